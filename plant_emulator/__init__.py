@@ -1,0 +1,4 @@
+"""tcc-hil plant emulator: nonlinear torque converter + clutch + engine + vehicle + reluctor sensors.
+
+It speaks the TCU's CAN contract (imports :mod:`tcu.codec`); the TCU never imports this package.
+"""

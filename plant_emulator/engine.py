@@ -1,0 +1,67 @@
+"""Engine torque at the crank: mean torque plus firing pulsation with cycle-to-cycle variation.
+
+A 4-stroke engine with ``z`` cylinders fires ``z/2`` times per crank revolution, so the pulsation is at
+``(z/2) n / 60`` Hz (40 Hz at 1200 RPM, 50 Hz at 1500 RPM for z = 4).  We model its fundamental:
+
+    T(theta) = T_mean + A_k cos((z/2) theta),   A_k = (c_gas T_mean^+ + A_0) (1 + cov xi_k)
+
+``A_k`` is redrawn at every firing event ``k`` (``xi_k ~ N(0, 1)``, seeded): cycle-to-cycle combustion
+variation.  Defaults: ``c_gas = 1.2`` (the fundamental of a 4-cylinder's gas torque at part load is
+about the mean torque or more), ``A_0 = 30 N·m`` (reciprocating inertia torque's 2nd order at 1500 RPM,
+0.5 kg per cylinder, 45 mm crank radius), ``cov = 0.05`` (typical combustion CoV of IMEP at part load).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from tcu.params import _param, _Validated
+
+
+@dataclass(frozen=True)
+class EngineParams(_Validated):
+    """Firing-pulse model parameters."""
+
+    cylinders: float = _param(4.0, "-", "4-cylinder 4-stroke")
+    gas_pulse_ratio: float = _param(1.2, "-", "fundamental amplitude / mean torque", positive=False)
+    pulse_offset: float = _param(30.0, "N m", "inertia-torque 2nd order at ~1500 RPM", positive=False)
+    cycle_cov: float = _param(0.05, "-", "cycle-to-cycle amplitude CoV", positive=False)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        from tcu.errors import ConfigError
+
+        if self.cylinders < 1 or self.cylinders != int(self.cylinders):
+            raise ConfigError(f"EngineParams.cylinders must be a positive whole number, got {self.cylinders}")
+
+
+class Engine:
+    """Crank torque source.  Pure object: the caller passes the crank angle."""
+
+    def __init__(self, params: EngineParams, seed: int) -> None:
+        self.params = params
+        self._seed = seed
+        self.reset()
+
+    def reset(self) -> None:
+        self._rng = np.random.default_rng(np.random.SeedSequence([self._seed, 0xE9]))
+        self._event = -1
+        self._gain = 1.0
+
+    @property
+    def firings_per_rev(self) -> float:
+        return self.params.cylinders / 2.0
+
+    def torque(self, crank_angle: float, mean_torque: float) -> float:
+        """Crank torque, N·m, at ``crank_angle`` rad for the given mean (indicated minus friction)."""
+        p = self.params
+        phase = self.firings_per_rev * crank_angle
+        event = math.floor(phase / (2.0 * math.pi))
+        if event != self._event:
+            self._event = event
+            self._gain = 1.0 + p.cycle_cov * float(self._rng.standard_normal())
+        amplitude = (p.gas_pulse_ratio * max(mean_torque, 0.0) + p.pulse_offset) * self._gain
+        return mean_torque + amplitude * math.cos(phase)

@@ -1,0 +1,228 @@
+"""The whole emulated driveline as one pure object: engine + converter + clutch + hydraulics + vehicle +
+thesis disturbance + reluctor sensors.  :meth:`Plant.step` advances by the dt it is given.
+
+Operating point.  The plant starts in equilibrium with the converter open: for the requested pump speed
+and open-converter slip, :func:`steady_point` gives the pump and turbine torques; the engine's mean
+torque is set to the pump torque and the road grade to whatever makes the road load equal the turbine
+torque.  A driver model then holds vehicle speed (a slow PI on turbine speed, 2 s time constant), so when
+the clutch engages the engine speed falls towards the turbine speed as it does in a car.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from plant_emulator.disturbance import ThesisDisturbance
+from plant_emulator.engine import Engine, EngineParams
+from plant_emulator.hydraulics import HydraulicParams, Hydraulics
+from plant_emulator.reluctor import ReluctorParams, ReluctorSensor
+from plant_emulator.torque_converter import ConverterState, TorqueConverter, steady_point
+from tcu.errors import ConfigError
+from tcu.linear_model import physical_form
+from tcu.params import ClutchParams, DrivelineParams, NominalModel, TorqueConverterParams
+from tcu.units import rpm_to_rad_s
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    """Everything that defines one emulated driveline (validated on construction)."""
+
+    model: NominalModel = field(default_factory=NominalModel)
+    engine: EngineParams = field(default_factory=EngineParams)
+    hydraulics: HydraulicParams = field(default_factory=HydraulicParams)
+    pump_sensor: ReluctorParams = field(default_factory=lambda: ReluctorParams(teeth=60, missing=2))
+    turbine_sensor: ReluctorParams = field(default_factory=lambda: ReluctorParams(teeth=40))
+    initial_pump_rpm: float = 1500.0
+    initial_slip_rpm: float = 300.0
+    level_pct: float = 0.0
+    seed: int = 0
+    driver_time_constant: float = 2.0
+    tick: float = 1e-3
+
+    def __post_init__(self) -> None:
+        for name in ("initial_pump_rpm", "initial_slip_rpm", "level_pct", "driver_time_constant", "tick"):
+            v = getattr(self, name)
+            if not math.isfinite(v):
+                raise ConfigError(f"plant: {name} must be finite, got {v!r}")
+        if not 300.0 <= self.initial_pump_rpm <= 6000.0:
+            raise ConfigError(f"plant: initial pump speed {self.initial_pump_rpm} RPM is outside 300..6000")
+        if not 0.0 < self.initial_slip_rpm < self.initial_pump_rpm:
+            raise ConfigError("plant: initial slip must be > 0 and below the pump speed")
+
+
+def perturbed(model: NominalModel, pct: float, seed: int) -> NominalModel:
+    """The nominal model with every physical parameter scaled by ``1 + U(-pct, pct)/100`` (seeded).
+
+    Angles are perturbed by the same relative amount; the linearization constant is not (it is a
+    design choice of the TCU, not a property of the plant).
+    """
+    if not (math.isfinite(pct) and 0.0 <= pct < 100.0):
+        raise ConfigError(f"mismatch must be in 0..100 %, got {pct!r}")
+    if pct == 0.0:
+        return model
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 0x3157]))
+
+    def scale(obj: TorqueConverterParams | ClutchParams | DrivelineParams, skip: tuple[str, ...]) -> object:
+        changes = {}
+        for name, value, _unit, _src in obj.describe():
+            if name in skip or not isinstance(value, float):
+                continue
+            changes[name] = value * (1.0 + float(rng.uniform(-pct, pct)) / 100.0)
+        return replace(obj, **changes)
+
+    return NominalModel(
+        converter=scale(model.converter, ("q_linearization",)),  # type: ignore[arg-type]
+        clutch=scale(model.clutch, ("p_max",)),  # type: ignore[arg-type]
+        driveline=scale(model.driveline, ("gravity",)),  # type: ignore[arg-type]
+    )
+
+
+@dataclass
+class PlantTruth:
+    """What the debug node broadcasts: the true state, SI."""
+
+    time: float = 0.0
+    omega_p: float = 0.0
+    omega_t: float = 0.0
+    omega_s: float = 0.0
+    flow: float = 0.0
+    clutch_torque: float = 0.0
+    clutch_pressure: float = 0.0
+    engine_torque: float = 0.0
+    engine_mean_torque: float = 0.0
+    slip_disturbance: float = 0.0
+    """Slip acceleration the TCU's nominal model does not explain, as clutch-torque equivalent, N·m."""
+    stator_held: bool = True
+    measured_pump: float = 0.0
+    measured_turbine: float = 0.0
+
+
+class Plant:
+    """The emulated driveline (pure object)."""
+
+    def __init__(self, config: PlantConfig, nominal: NominalModel | None = None) -> None:
+        """``config.model`` is the *true* plant; ``nominal`` (default: the same) defines the slip
+        disturbance the truth frame reports, i.e. what the TCU's own model does not explain."""
+        self.config = config
+        m = config.model
+        self.j_pump = m.pump_side_inertia
+        self.j_turbine = m.turbine_side_inertia
+        self.converter = TorqueConverter(m.converter, m.clutch, self.j_pump, self.j_turbine)
+        self.engine = Engine(config.engine, config.seed)
+        self.hydraulics = Hydraulics(config.hydraulics, config.tick)
+        self.pump_sensor = ReluctorSensor(config.pump_sensor, config.seed * 2 + 1)
+        self.turbine_sensor = ReluctorSensor(config.turbine_sensor, config.seed * 2 + 2)
+        nominal_lin = physical_form(nominal or m)
+        self._nom_A = nominal_lin.A
+        self._nom_e = nominal_lin.e
+        self._nom_k = 1.0 / nominal_lin.inertias[0] + 1.0 / nominal_lin.inertias[1]
+        wp0 = rpm_to_rad_s(config.initial_pump_rpm)
+        wt0 = rpm_to_rad_s(config.initial_pump_rpm - config.initial_slip_rpm)
+        self._op = steady_point(m.converter, wp0, wt0)
+        self.disturbance = ThesisDisturbance(
+            config.level_pct, (self._op.omega_p, self._op.omega_t, max(self._op.omega_s, wt0)), config.seed
+        )
+        base = m.driveline.road_load_torque(wt0)
+        weight_term = m.driveline.road_load_torque(wt0, grade=1.0) - base
+        self.grade = (self._op.turbine_torque - base) / weight_term
+        self.reset()
+
+    def reset(self) -> None:
+        op = self._op
+        self.state = ConverterState(op.omega_p, op.omega_t, op.omega_s, op.q)
+        self.time = 0.0
+        self.theta_p = 0.0
+        self.theta_t = 0.0
+        self.engine.reset()
+        self.hydraulics.reset()
+        self.disturbance.reset()
+        self.pump_sensor.reset()
+        self.turbine_sensor.reset()
+        self.speed_target = op.omega_t
+        self.engine_mean = op.pump_torque
+        self._driver_integral = op.pump_torque
+        self.truth = PlantTruth(
+            omega_p=op.omega_p, omega_t=op.omega_t, omega_s=op.omega_s, flow=op.q, engine_mean_torque=op.pump_torque
+        )
+        # spin the sensors up over one revolution so they report from the first sample
+        self._prime_sensors()
+
+    def _prime_sensors(self) -> None:
+        st = self.state
+        t_prime = 2.0 * math.pi / max(st.omega_t, 1.0) * 1.05
+        t0 = -t_prime
+        for sensor, w in ((self.pump_sensor, st.omega_p), (self.turbine_sensor, st.omega_t)):
+            sensor.reset(angle=w * t0, time=t0)
+            sensor.advance(t0, w * t0, w, 0.0, 0.0, w)
+
+    def driver_torque(self, dt: float) -> float:
+        """Slow speed-holding driver: PI on turbine speed with the configured time constant."""
+        tau = self.config.driver_time_constant
+        err = self.speed_target - self.state.omega_t
+        kp = self.j_turbine / tau * 2.0
+        ki = self.j_turbine / tau**2
+        self._driver_integral += ki * err * dt
+        return self._driver_integral + kp * err
+
+    def step(self, dt: float, pressure_command: float, engine_mean_torque: float | None = None) -> PlantTruth:
+        """Advance by ``dt`` s with the clutch pressure command (Pa) held; return the truth.
+
+        ``engine_mean_torque`` (N·m) overrides the driver model when given (scenario torque profile).
+        """
+        pressure = self.hydraulics.step(pressure_command, dt)
+        mean = self.driver_torque(dt) if engine_mean_torque is None else engine_mean_torque
+        self.engine_mean = mean
+        d = self.disturbance.step(dt)
+        tc = self.converter
+        n = tc.substeps(pressure, dt)
+        h = dt / n
+        st = self.state
+        road = self.config.model.driveline.road_load_torque
+        t_engine = 0.0
+        for _ in range(n):
+            wp0, wt0 = st.omega_p, st.omega_t
+            t_engine = self.engine.torque(self.theta_p, mean)
+            t_load = road(wt0, self.grade)
+            tc.step(
+                st, h, t_engine + self.j_pump * d[0], t_load - self.j_turbine * d[1], pressure, n=1,
+                t_stator=self.config.model.converter.i_stator * d[2],
+            )
+            t0 = self.time
+            self.time = t0 + h
+            th_p0, th_t0 = self.theta_p, self.theta_t
+            self.theta_p += 0.5 * h * (wp0 + st.omega_p)
+            self.theta_t += 0.5 * h * (wt0 + st.omega_t)
+            self.pump_sensor.advance(t0, th_p0, wp0, self.time, self.theta_p, st.omega_p)
+            self.turbine_sensor.advance(t0, th_t0, wt0, self.time, self.theta_t, st.omega_t)
+        out = tc.last
+        tr = self.truth
+        tr.time = self.time
+        tr.omega_p, tr.omega_t, tr.omega_s, tr.flow = st.omega_p, st.omega_t, st.omega_s, st.q
+        tr.clutch_torque = out.clutch_torque
+        tr.clutch_pressure = pressure
+        tr.engine_torque = t_engine
+        tr.engine_mean_torque = mean
+        tr.stator_held = out.stator_held
+        tr.slip_disturbance = self._slip_disturbance(t_engine, d, pressure)
+        tr.measured_pump = self.pump_sensor.sample(self.time)
+        tr.measured_turbine = self.turbine_sensor.sample(self.time)
+        return tr
+
+    def _slip_disturbance(self, t_engine: float, d: list[float], pressure: float) -> float:
+        """True slip acceleration minus the nominal linear prediction, as clutch-torque equivalent (N·m)."""
+        st = self.state
+        x = (st.omega_p, st.omega_t, st.omega_s, st.q)
+        road = self.config.model.driveline.road_load_torque(st.omega_t, self.grade)
+        c = self.config.model.converter
+        dx = self.converter.derivatives(
+            x, t_engine + self.j_pump * d[0], road - self.j_turbine * d[1], pressure, t_stator=c.i_stator * d[2]
+        )
+        slip_acc = dx[0] - dx[1]
+        A, e = self._nom_A, self._nom_e
+        xs = (st.omega_p, st.omega_t, st.omega_s)
+        nominal = sum((A[0, j] - A[1, j]) * xs[j] for j in range(3)) + e[0] - e[1]
+        nominal -= self._nom_k * self.converter.last.clutch_torque
+        return (slip_acc - nominal) / self._nom_k

@@ -1,0 +1,140 @@
+"""Reluctor (tone-wheel) speed sensor: tooth edges from the integrated shaft angle, a capture timer, and
+speed from tooth periods -- the way an ECM/TCU capture unit measures speed, errors included.
+
+Physics of the errors (design notes §2)
+---------------------------------------
+* Timer quantization ``dt_q``: an edge time is floored to the timer tick, so one period is off by up to
+  ``dt_q`` and the speed by ``dn ~ n^2 N dt_q / 60`` (RPM) -- it grows with speed squared.
+* Pitch error: tooth ``k`` sits at ``2 pi (k + eps_k) / N``; ``eps`` is fixed per wheel (seeded) so the
+  speed error repeats once per revolution, ``~ eps n``.
+* Missing teeth (60-2 crank wheel): the gap spans ``missing + 1`` pitches.  A capture unit that knows the
+  gap divides by the right angle (``handle_gap=True``); a naive one reports a speed spike.
+* Few teeth (12-tooth turbine wheel) give a new edge only every few ms: the sampled value is the last
+  completed period, held between edges (zero-order hold), so it lags.
+* No edge for ``timeout`` s reads as 0 speed (a real capture unit's stall detection).
+
+Pure object: the plant calls :meth:`advance` with the shaft angle/speed at both ends of each step.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from tcu.errors import ConfigError
+
+TWO_PI = 2.0 * math.pi
+
+
+@dataclass(frozen=True)
+class ReluctorParams:
+    """Tone wheel and capture unit."""
+
+    teeth: int = 60
+    """Tooth positions on the wheel, missing ones included (60 for a 60-2 wheel)."""
+    missing: int = 0
+    """Consecutive missing teeth (2 for a 60-2 crank wheel)."""
+    pitch_error_std: float = 0.001
+    """Standard deviation of tooth position error, fraction of a pitch."""
+    timer_resolution: float = 1e-6
+    """Capture timer tick, s."""
+    average_teeth: int = 1
+    """Periods averaged per speed value (1: last tooth period only)."""
+    handle_gap: bool = True
+    """Whether the capture unit knows where the missing-tooth gap is."""
+    timeout: float = 0.05
+    """No edge for this long reads 0 speed, s."""
+
+    def __post_init__(self) -> None:
+        if self.teeth < 2 or self.missing < 0 or self.missing >= self.teeth - 1:
+            raise ConfigError(f"reluctor: need teeth >= 2 and 0 <= missing < teeth-1, got {self}")
+        for name in ("pitch_error_std", "timer_resolution", "timeout"):
+            v = getattr(self, name)
+            if not math.isfinite(v) or v < 0:
+                raise ConfigError(f"reluctor: {name} must be finite and >= 0, got {v!r}")
+        if self.average_teeth < 1:
+            raise ConfigError("reluctor: average_teeth must be >= 1")
+
+
+class ReluctorSensor:
+    """One wheel on one shaft."""
+
+    def __init__(self, params: ReluctorParams, seed: int) -> None:
+        self.params = params
+        n = params.teeth
+        rng = np.random.default_rng(np.random.SeedSequence([seed, 0x7EE7]))
+        eps = rng.standard_normal(n) * params.pitch_error_std
+        present = [k for k in range(n) if not (params.missing and k >= n - params.missing)]
+        # edge angles within one revolution, sorted, with the angle (in pitches) since the previous edge
+        self._edges = [TWO_PI * (k + float(eps[k])) / n for k in present]
+        self._pitches = []
+        for i, k in enumerate(present):
+            prev = present[i - 1] if i > 0 else present[-1] - n
+            self._pitches.append(k - prev)
+        self.reset()
+
+    def reset(self, angle: float = 0.0, time: float = 0.0) -> None:
+        self._rev = math.floor(angle / TWO_PI)
+        within = angle - self._rev * TWO_PI
+        self._idx = next((i for i, e in enumerate(self._edges) if e > within), len(self._edges))
+        if self._idx == len(self._edges):
+            self._idx = 0
+            self._rev += 1
+        self._times: deque[float] = deque(maxlen=self.params.average_teeth + 1)
+        self._angles: deque[float] = deque(maxlen=self.params.average_teeth + 1)
+        self._last_edge_time = time
+        self.speed = 0.0
+        self.edges_seen = 0
+
+    def _next_edge_angle(self) -> float:
+        return self._rev * TWO_PI + self._edges[self._idx]
+
+    def advance(self, t0: float, theta0: float, omega0: float, t1: float, theta1: float, omega1: float) -> None:
+        """Record every tooth edge the shaft passed between ``(t0, theta0)`` and ``(t1, theta1)``.
+
+        The angle in between follows the quadratic with end speeds ``omega0``, ``omega1``.
+        """
+        h = t1 - t0
+        if h <= 0.0:
+            return
+        p = self.params
+        acc = (omega1 - omega0) / h
+        while True:
+            target = self._next_edge_angle()
+            if target > theta1:
+                break
+            dtheta = target - theta0
+            if abs(acc) < 1e-9 or omega0 <= 0.0:
+                tau = dtheta / max(omega0, 1e-9) if omega0 > 0.0 else h * dtheta / max(theta1 - theta0, 1e-12)
+            else:
+                disc = omega0 * omega0 + 2.0 * acc * dtheta
+                tau = (-omega0 + math.sqrt(max(disc, 0.0))) / acc
+            tau = min(max(tau, 0.0), h)
+            t_edge = t0 + tau
+            if p.timer_resolution > 0.0:
+                t_edge = math.floor(t_edge / p.timer_resolution) * p.timer_resolution
+            pitches = self._pitches[self._idx] if p.handle_gap else 1
+            self._times.append(t_edge)
+            self._angles.append(pitches * TWO_PI / p.teeth)
+            self._last_edge_time = t_edge
+            self.edges_seen += 1
+            if len(self._times) >= 2:
+                span = self._times[-1] - self._times[0]
+                angle = sum(list(self._angles)[1:])
+                if span > 0.0:
+                    self.speed = angle / span
+            self._idx += 1
+            if self._idx == len(self._edges):
+                self._idx = 0
+                self._rev += 1
+
+    def sample(self, t: float) -> float:
+        """Speed (rad/s) the capture unit reports at time ``t``: last periods, or 0 after a stall."""
+        if t - self._last_edge_time > self.params.timeout:
+            self.speed = 0.0
+            self._times.clear()
+            self._angles.clear()
+        return self.speed

@@ -1,0 +1,267 @@
+"""Nonlinear torque converter with lock-up clutch, (2.6)-(2.9) with (2.5) and the stator's one-way clutch.
+
+States ``(omega_p, omega_t, omega_s, Q)``: pump, turbine, stator speed (rad/s) and torus flow (m^3/s).
+The pump shaft carries the engine inertia and the turbine shaft the reflected vehicle inertia, so the
+"pump" and "turbine" equations are those of the two shafts.
+
+The four equations are Hrovat & Tobler's (1985) with the thesis' clutch term.  They are linear in the
+derivatives: ``M [w_p', w_t', w_s', Q'] = f``, with the constant mass matrix
+
+    M = [[J_p, 0, 0, rho S_p], [0, J_t, 0, rho S_t], [0, 0, I_s, rho S_s],
+         [rho S_p, rho S_t, rho S_s, rho L_f / A]]
+
+Resolutions of the seed (each decided, see design notes §2)
+-----------------------------------------------------------
+* **Clutch sign.**  (2.6) and (2.7) both *add* the clutch torque; physically it loads the pump and drives
+  the turbine when ``omega_p > omega_t`` (as (2.14)-(2.15) then write), so it enters ``-T_c`` on the pump
+  and ``+T_c`` on the turbine.  The apply force is floored at zero (a spring-returned piston cannot pull).
+* **Stator one-way clutch.**  With ``T_s = 0`` the equations give large negative stator speeds below the
+  coupling point.  A real stator sits on a one-way clutch: while the fluid pushes it backwards the clutch
+  holds ``omega_s = 0`` (the stator equation is dropped; the reaction ``T_s >= 0`` follows from it); when
+  the fluid torque turns positive the stator freewheels and all four states integrate.
+* **P_L** (undefined in the thesis) is Hrovat's pressure loss, Pa::
+
+      P_L = rho/2 [C_sh (v_p^2 + v_t^2 + v_s^2) + C_f V^2 (sec^2 a_p + sec^2 a_t + sec^2 a_s)],  V = Q/A
+
+  with the shock velocities at each inlet (R_k: *exit* radius of element k; each inlet radius is the
+  upstream element's exit radius; b_k: inlet angles, Adibi Asl 2014)::
+
+      v_p = R_s (w_s - w_p) + V (tan a_s - tan b_p)
+      v_t = R_p (w_p - w_t) + V (tan a_p - tan b_t)
+      v_s = R_t (w_t - w_s) + V (tan a_t - tan b_s)
+
+  ``C_f`` of Table 2.1 is the friction coefficient ``f``.
+
+Integration: classical RK4 at ``h = 0.5 ms`` (two steps per 1 ms control tick), subdivided when the
+clutch's slip stiffness ``k = mu n r F / alpha (1/J_p + 1/J_t)`` would exceed ``h k <= 1.5`` (RK4's real-
+axis stability limit is 2.78).  The flow mode has a time constant of ~8 ms at stall and the 50 Hz firing
+pulse is resolved with 40 points per period, so 0.5 ms is accurate as well as stable; the tests compare
+against a 0.05 ms reference.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.optimize
+
+from tcu.params import ClutchParams, TorqueConverterParams
+
+
+@dataclass
+class ConverterState:
+    """Mutable plant state: speeds in rad/s, flow in m^3/s."""
+
+    omega_p: float
+    omega_t: float
+    omega_s: float
+    q: float
+
+    def as_tuple(self) -> tuple[float, float, float, float]:
+        return (self.omega_p, self.omega_t, self.omega_s, self.q)
+
+
+@dataclass(frozen=True)
+class ConverterOutputs:
+    """Torques at one evaluation, N·m (all signs as acting on the element)."""
+
+    pump_fluid_torque: float
+    turbine_fluid_torque: float
+    stator_fluid_torque: float
+    stator_reaction: float
+    clutch_torque: float
+    pressure_loss: float
+    stator_held: bool
+
+
+class TorqueConverter:
+    """The nonlinear converter + lock-up clutch on a pump shaft of inertia ``j_pump`` and a turbine shaft
+    of inertia ``j_turbine`` (kg m^2).  Pure object: :meth:`step` integrates with the dt given."""
+
+    max_substep = 0.5e-3
+
+    def __init__(
+        self,
+        converter: TorqueConverterParams,
+        clutch: ClutchParams,
+        j_pump: float,
+        j_turbine: float,
+    ) -> None:
+        self.tc = converter
+        self.clutch = clutch
+        self.j_pump = j_pump
+        self.j_turbine = j_turbine
+        tc = converter
+        rho = tc.rho
+        m_full = np.array(
+            [
+                [j_pump, 0.0, 0.0, rho * tc.s_pump],
+                [0.0, j_turbine, 0.0, rho * tc.s_turbine],
+                [0.0, 0.0, tc.i_stator, rho * tc.s_stator],
+                [rho * tc.s_pump, rho * tc.s_turbine, rho * tc.s_stator, rho * tc.fluid_length / tc.flow_area],
+            ]
+        )
+        held = m_full[np.ix_([0, 1, 3], [0, 1, 3])]
+        self._inv_free = tuple(tuple(float(v) for v in row) for row in np.linalg.inv(m_full))
+        self._inv_held = tuple(tuple(float(v) for v in row) for row in np.linalg.inv(held))
+        self._tan = (math.tan(tc.a_pump), math.tan(tc.a_turbine), math.tan(tc.a_stator))
+        self._tan_in = (math.tan(tc.b_pump), math.tan(tc.b_turbine), math.tan(tc.b_stator))
+        self._sec2_sum = sum(1.0 / math.cos(a) ** 2 for a in (tc.a_pump, tc.a_turbine, tc.a_stator))
+        self._rho_s_stator = rho * tc.s_stator
+        self.last = ConverterOutputs(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, True)
+
+    # -- physics -----------------------------------------------------------------------------------
+    def clutch_torque(self, pressure: float, slip: float) -> float:
+        """(2.5) ``mu n r (A p - F_s)^+ tanh(slip / alpha)``, N·m; ``pressure`` in Pa, slip in rad/s."""
+        c = self.clutch
+        force = c.piston_area * pressure - c.spring_force
+        if force <= 0.0:
+            return 0.0
+        return c.torque_per_newton * force * math.tanh(slip / c.alpha)
+
+    def fluid_torques(self, wp: float, wt: float, ws: float, q: float) -> tuple[float, float, float, float]:
+        """Fluid torques on pump, turbine, stator (N·m) and the flow equation's right side (Pa)."""
+        tc = self.tc
+        rho = tc.rho
+        rp, rt, rs = tc.r_pump, tc.r_turbine, tc.r_stator
+        tp, tt, ts = self._tan
+        v = q / tc.flow_area
+        mp = wp * rp * rp + rp * v * tp  # angular momentum per unit mass leaving each element
+        mt = wt * rt * rt + rt * v * tt
+        ms = ws * rs * rs + rs * v * ts
+        tau_p = -rho * q * (mp - ms)
+        tau_t = -rho * q * (mt - mp)
+        tau_s = -rho * q * (ms - mt)
+        bp, bt, bs = self._tan_in
+        vp = rs * (ws - wp) + v * (ts - bp)
+        vt = rp * (wp - wt) + v * (tp - bt)
+        vs = rt * (wt - ws) + v * (tt - bs)
+        p_loss = 0.5 * rho * (tc.c_shock * (vp * vp + vt * vt + vs * vs) + tc.c_friction * v * v * self._sec2_sum)
+        f_q = (
+            rho * (rp * rp * (wp * wp - wt * wp) + rt * rt * (wt * wt - ws * wt) + rs * rs * (ws * ws - wp * ws))
+            + rho * v * (wp * (rp * tp - rs * ts) + wt * (rt * tt - rp * tp) + ws * (rs * ts - rt * tt))
+            - p_loss
+        )
+        return tau_p, tau_t, tau_s, f_q
+
+    def derivatives(
+        self,
+        x: tuple[float, float, float, float],
+        t_engine: float,
+        t_load: float,
+        pressure: float,
+        t_stator: float = 0.0,
+    ) -> tuple[float, float, float, float]:
+        """``(w_p', w_t', w_s', Q')`` for pump-shaft torque ``t_engine``, turbine load ``t_load`` and an
+        external stator torque ``t_stator`` (N·m; used only to inject the thesis disturbance)."""
+        wp, wt, ws, q = x
+        tau_p, tau_t, tau_s, f_q = self.fluid_torques(wp, wt, ws, q)
+        tau_s += t_stator
+        t_c = self.clutch_torque(pressure, wp - wt)
+        fp = tau_p + t_engine - t_c
+        ft = tau_t - t_load + t_c
+        if ws <= 0.0:
+            m = self._inv_held
+            dwp = m[0][0] * fp + m[0][1] * ft + m[0][2] * f_q
+            dwt = m[1][0] * fp + m[1][1] * ft + m[1][2] * f_q
+            dq = m[2][0] * fp + m[2][1] * ft + m[2][2] * f_q
+            reaction = self._rho_s_stator * dq - tau_s
+            if reaction >= 0.0:
+                self.last = ConverterOutputs(tau_p, tau_t, tau_s, reaction, t_c, 0.0, True)
+                return dwp, dwt, 0.0, dq
+        m4 = self._inv_free
+        dwp = m4[0][0] * fp + m4[0][1] * ft + m4[0][2] * tau_s + m4[0][3] * f_q
+        dwt = m4[1][0] * fp + m4[1][1] * ft + m4[1][2] * tau_s + m4[1][3] * f_q
+        dws = m4[2][0] * fp + m4[2][1] * ft + m4[2][2] * tau_s + m4[2][3] * f_q
+        dq = m4[3][0] * fp + m4[3][1] * ft + m4[3][2] * tau_s + m4[3][3] * f_q
+        self.last = ConverterOutputs(tau_p, tau_t, tau_s, 0.0, t_c, 0.0, False)
+        return dwp, dwt, dws, dq
+
+    def substeps(self, pressure: float, dt: float) -> int:
+        """Number of RK4 substeps for ``dt`` so that ``h <= 0.5 ms`` and ``h k_clutch <= 1.5``."""
+        c = self.clutch
+        force = max(c.piston_area * pressure - c.spring_force, 0.0)
+        stiffness = c.torque_per_newton * force / c.alpha * (1.0 / self.j_pump + 1.0 / self.j_turbine)
+        h = self.max_substep if stiffness <= 0.0 else min(self.max_substep, 1.5 / stiffness)
+        return max(1, math.ceil(dt / h - 1e-9))
+
+    def step(
+        self,
+        state: ConverterState,
+        dt: float,
+        t_engine: float,
+        t_load: float,
+        pressure: float,
+        n: int = 0,
+        t_stator: float = 0.0,
+    ) -> None:
+        """Advance ``state`` in place by ``dt`` s (RK4, inputs held over the step)."""
+        n = n or self.substeps(pressure, dt)
+        h = dt / n
+        x = state.as_tuple()
+        f = self.derivatives
+        for _ in range(n):
+            k1 = f(x, t_engine, t_load, pressure, t_stator)
+            x2 = (x[0] + 0.5 * h * k1[0], x[1] + 0.5 * h * k1[1], x[2] + 0.5 * h * k1[2], x[3] + 0.5 * h * k1[3])
+            k2 = f(x2, t_engine, t_load, pressure, t_stator)
+            x3 = (x[0] + 0.5 * h * k2[0], x[1] + 0.5 * h * k2[1], x[2] + 0.5 * h * k2[2], x[3] + 0.5 * h * k2[3])
+            k3 = f(x3, t_engine, t_load, pressure, t_stator)
+            x4 = (x[0] + h * k3[0], x[1] + h * k3[1], x[2] + h * k3[2], x[3] + h * k3[3])
+            k4 = f(x4, t_engine, t_load, pressure, t_stator)
+            h6 = h / 6.0
+            x = (
+                x[0] + h6 * (k1[0] + 2.0 * k2[0] + 2.0 * k3[0] + k4[0]),
+                x[1] + h6 * (k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1]),
+                max(0.0, x[2] + h6 * (k1[2] + 2.0 * k2[2] + 2.0 * k3[2] + k4[2])),  # one-way clutch
+                x[3] + h6 * (k1[3] + 2.0 * k2[3] + 2.0 * k3[3] + k4[3]),
+            )
+        state.omega_p, state.omega_t, state.omega_s, state.q = x
+        # refresh the reported torques at the end state
+        f(x, t_engine, t_load, pressure, t_stator)
+
+
+@dataclass(frozen=True)
+class SteadyPoint:
+    """Steady operating point at fixed shaft speeds (a dynamometer test), SI."""
+
+    omega_p: float
+    omega_t: float
+    omega_s: float
+    q: float
+    pump_torque: float
+    turbine_torque: float
+    stator_held: bool
+
+    @property
+    def speed_ratio(self) -> float:
+        return self.omega_t / self.omega_p
+
+    @property
+    def torque_ratio(self) -> float:
+        return self.turbine_torque / self.pump_torque
+
+
+def steady_point(tc: TorqueConverterParams, omega_p: float, omega_t: float) -> SteadyPoint:
+    """Steady flow and torques with both shafts held at the given speeds (clutch open).
+
+    The stator either freewheels at the speed where its fluid torque vanishes, or -- if that speed would
+    be negative -- is held at 0 by the one-way clutch.  The flow then solves ``Q' = 0`` in (2.9).
+    """
+    model = TorqueConverter(tc, ClutchParams(), 1.0, 1.0)
+    v_tan_t, v_tan_s = math.tan(tc.a_turbine), math.tan(tc.a_stator)
+
+    def stator_speed(q: float) -> float:
+        v = q / tc.flow_area
+        free = (omega_t * tc.r_turbine**2 + tc.r_turbine * v * v_tan_t - tc.r_stator * v * v_tan_s) / tc.r_stator**2
+        return max(0.0, free)
+
+    def residual(q: float) -> float:
+        return model.fluid_torques(omega_p, omega_t, stator_speed(q), q)[3]
+
+    q_hi = 1.0
+    q = float(scipy.optimize.brentq(residual, 1e-9, q_hi, xtol=1e-12))
+    ws = stator_speed(q)
+    tau_p, tau_t, _tau_s, _ = model.fluid_torques(omega_p, omega_t, ws, q)
+    return SteadyPoint(omega_p, omega_t, ws, q, -tau_p, tau_t, ws <= 0.0)

@@ -1,0 +1,82 @@
+"""Decode a stream of frames (live from a bus or from a log file) into per-sample signal arrays.
+
+One recorder serves the runner (live), ``tcc-trace inspect`` and ``plot`` (from files): it keeps the
+latest decoded value of every signal it cares about and appends one row per truth (or, without truth
+frames, per sensor) sample.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import can
+import numpy as np
+
+from tcu.codec import Contract
+
+COLUMNS = (
+    "t", "pump_rpm", "turbine_rpm", "stator_rpm", "meas_pump_rpm", "meas_turbine_rpm", "target_rpm",
+    "enabled", "mode", "pressure_cmd_kpa", "clutch_torque_nm", "disturbance_nm", "est_disturbance_nm",
+    "engine_torque_nm", "clutch_pressure_kpa",
+)
+
+
+@dataclass
+class Recorder:
+    """Rows of the signals above; ``source`` says whether slip comes from truth or measured speeds."""
+
+    contract: Contract
+    rows: list[tuple[float, ...]] = field(default_factory=list)
+    has_truth: bool = False
+
+    def __post_init__(self) -> None:
+        self._latest = dict.fromkeys(COLUMNS, float("nan"))
+        self._latest["mode"] = 0.0
+        self._latest["enabled"] = 0.0
+        ids = self.contract.by_name
+        self._ids = {name: spec.frame_id for name, spec in ids.items()}
+        self._decoders = {spec.frame_id: spec.message for spec in ids.values()}
+        self._truth_id = self._ids.get("PLANT_TRUTH_SPEEDS")
+        self._sensor_id = self._ids.get("SPEED_SENSORS")
+        self._map = {
+            "PLANT_TRUTH_SPEEDS": (("TruthPumpSpeed", "pump_rpm"), ("TruthTurbineSpeed", "turbine_rpm"),
+                                   ("TruthStatorSpeed", "stator_rpm")),
+            "PLANT_TRUTH_TORQUES": (("TruthClutchTorque", "clutch_torque_nm"), ("TruthDisturbance", "disturbance_nm"),
+                                    ("TruthClutchPressure", "clutch_pressure_kpa"),
+                                    ("TruthEngineTorque", "engine_torque_nm")),
+            "SPEED_SENSORS": (("PumpSpeed", "meas_pump_rpm"), ("TurbineSpeed", "meas_turbine_rpm")),
+            "TESTER_REQUEST": (("SlipTargetRequest", "target_rpm"), ("SlipControlEnable", "enabled")),
+            "TCC_COMMAND": (("TccMode", "mode"), ("ClutchPressureCmd", "pressure_cmd_kpa")),
+            "TCU_STATUS": (("EstDisturbance", "est_disturbance_nm"),),
+        }
+        self._by_id = {self._ids[n]: m for n, m in self._map.items() if n in self._ids}
+
+    def feed(self, msg: can.Message) -> None:
+        """Take one frame; frames that do not decode are skipped (inspect counts them separately)."""
+        if msg.is_error_frame or msg.is_remote_frame:
+            return
+        fid = msg.arbitration_id
+        mapping = self._by_id.get(fid)
+        if mapping is None:
+            return
+        try:
+            values = self._decoders[fid].decode(bytes(msg.data), decode_choices=False)
+        except Exception:
+            return
+        latest = self._latest
+        for sig, col in mapping:
+            v = values.get(sig)
+            if isinstance(v, (int, float)):
+                latest[col] = float(v)
+        if fid == self._truth_id:
+            self.has_truth = True
+        if fid == self._truth_id or (fid == self._sensor_id and not self.has_truth):
+            latest["t"] = float(msg.timestamp)
+            if not self.has_truth:
+                latest["pump_rpm"] = latest["meas_pump_rpm"]
+                latest["turbine_rpm"] = latest["meas_turbine_rpm"]
+            self.rows.append(tuple(latest[c] for c in COLUMNS))
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        data = np.array(self.rows, dtype=float) if self.rows else np.zeros((0, len(COLUMNS)))
+        return {c: data[:, i] for i, c in enumerate(COLUMNS)}

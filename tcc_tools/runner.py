@@ -1,0 +1,155 @@
+"""One closed-loop run: the TCU and the emulator services on python-can's ``virtual`` bus, in lockstep.
+
+Both nodes are the same :class:`~tcu.service.TcuCore` and :class:`~plant_emulator.service.EmulatorCore`
+the two console commands run; every frame goes through the DBC codec and the bus.  A third bus
+participant records everything (the trace and the metrics are computed from the truth frames).
+``tcc-study run`` and ``tcc-study sweep`` both call :func:`run_closed_loop`.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import can
+
+from plant_emulator.scenario import load_scenario
+from plant_emulator.service import EmulatorConfig, EmulatorCore
+from tcc_tools.metrics import slip_metrics
+from tcc_tools.recorder import Recorder
+from tcu.bus import open_logger
+from tcu.codec import Contract
+from tcu.controllers.slip import ControllerConfig
+from tcu.errors import ConfigError
+from tcu.scheduler import TickStats, deliver, send_all
+from tcu.service import TcuConfig, TcuCore
+
+_run_ids = itertools.count()
+
+FrameHook = Callable[[list[can.Message], float], list[can.Message]]
+"""Takes the frames a node is about to send at time t; returns what reaches the bus (fault injection)."""
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """What one run is: controller x disturbance level x seed x plant perturbation x scenario."""
+
+    controller: str = "idobc"
+    level_pct: float = 0.0
+    seed: int = 0
+    scenario: str = "thesis"
+    duration: float | None = None
+    mismatch_pct: float = 0.0
+    torque_signal_error_pct: float = 0.0
+    cancellation: str = "steady"
+    faults: str | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("level_pct", "mismatch_pct", "torque_signal_error_pct"):
+            if not math.isfinite(getattr(self, name)):
+                raise ConfigError(f"{name} must be finite")
+        if self.duration is not None and not (math.isfinite(self.duration) and self.duration > 0):
+            raise ConfigError(f"duration must be a positive number of seconds, got {self.duration}")
+
+
+@dataclass
+class RunResult:
+    metrics: dict[str, Any]
+    data: dict[str, Any] = field(repr=False, default_factory=dict)
+    tcu: TcuCore | None = field(repr=False, default=None)
+    emulator: EmulatorCore | None = field(repr=False, default=None)
+
+
+def build_nodes(spec: RunSpec, contract: Contract) -> tuple[TcuCore, EmulatorCore]:
+    scenario = load_scenario(spec.scenario, spec.duration)
+    tcu = TcuCore(TcuConfig(controller=spec.controller,
+                            control=ControllerConfig(cancellation=spec.cancellation)), contract)  # type: ignore[arg-type]
+    emu = EmulatorCore(EmulatorConfig(
+        scenario=scenario, level_pct=spec.level_pct, seed=spec.seed, mismatch_pct=spec.mismatch_pct,
+        torque_signal_error_pct=spec.torque_signal_error_pct,
+    ), contract)
+    return tcu, emu
+
+
+def run_closed_loop(
+    spec: RunSpec,
+    trace: str | Path | None = None,
+    contract: Contract | None = None,
+    emulator_hook: FrameHook | None = None,
+    tcu_hook: FrameHook | None = None,
+    keep_nodes: bool = False,
+) -> RunResult:
+    """Run ``spec`` to the end of its scenario; return the metric set (and the recorded arrays)."""
+    contract = contract or Contract()
+    tcu, emu = build_nodes(spec, contract)
+    if spec.faults is not None:
+        from tcc_tools.faults import fault_hooks
+
+        emulator_hook, tcu_hook = fault_hooks(spec.faults, spec.seed, contract)
+    channel = f"tcc-run-{os.getpid()}-{next(_run_ids)}"
+    buses = [can.Bus(interface="virtual", channel=channel, preserve_timestamps=True) for _ in range(3)]
+    tcu_bus, emu_bus, mon_bus = buses
+    recorder = Recorder(contract)
+    writer = open_logger(trace) if trace is not None else None
+    stats = TickStats()
+    period = emu.config.tick
+    n_ticks = round(emu.config.scenario.duration / period)
+    wall0 = time.perf_counter()
+    try:
+        for k in range(n_ticks):
+            now = k * period
+            deliver(emu_bus, emu, now, timestamp=now)
+            frames = emu.tick(now)
+            if emulator_hook is not None:
+                frames = emulator_hook(frames, now)
+            send_all(emu_bus, emu, frames, now)
+            deliver(tcu_bus, tcu, now, timestamp=now)
+            t0 = time.perf_counter()
+            out = tcu.tick(now)
+            stats.add(time.perf_counter() - t0)
+            if tcu_hook is not None:
+                out = tcu_hook(out, now)
+            send_all(tcu_bus, tcu, out, now)
+            while (msg := mon_bus.recv(timeout=0.0)) is not None:
+                recorder.feed(msg)
+                if writer is not None:
+                    writer.on_message_received(msg)
+        final = tcu.shutdown_frames(n_ticks * period)
+        send_all(tcu_bus, tcu, final, n_ticks * period)
+        while (msg := mon_bus.recv(timeout=0.0)) is not None:
+            recorder.feed(msg)
+            if writer is not None:
+                writer.on_message_received(msg)
+    finally:
+        wall = time.perf_counter() - wall0
+        for bus in buses:
+            bus.shutdown()
+        if writer is not None:
+            writer.stop()
+    data = recorder.arrays()
+    metrics: dict[str, Any] = {
+        "controller": spec.controller,
+        "level_pct": spec.level_pct,
+        "seed": spec.seed,
+        "scenario": spec.scenario,
+        "duration_s": n_ticks * period,
+        "mismatch_pct": spec.mismatch_pct,
+        "torque_signal_error_pct": spec.torque_signal_error_pct,
+    }
+    metrics.update(slip_metrics(data))
+    metrics["tick_us_median"] = stats.median_us()
+    metrics["tick_us_p99"] = stats.p99_us()
+    metrics["realtime_factor"] = (n_ticks * period) / wall if wall > 0 else math.nan
+    metrics["failsafe_entries"] = tcu.counters.failsafe_entries
+    metrics["rejected_frames"] = {c.name: n for c, n in tcu.rx.counts.items() if c.rejected and n}
+    return RunResult(metrics, data, tcu if keep_nodes else None, emu if keep_nodes else None)
+
+
+def with_overrides(spec: RunSpec, **changes: Any) -> RunSpec:
+    return replace(spec, **changes)

@@ -1,0 +1,156 @@
+"""``tcc-study`` -- closed-loop runs and controller studies.
+
+    tcc-study run --controller NAME --level PCT [--seed N] [--duration S] [--trace FILE] [--plot PNG] [--json]
+    tcc-study sweep [--controllers ...] [--levels ...] [--seeds N] [--plants thesis,nonlinear] --out DIR
+    tcc-study faults --list
+
+``run`` is the TCU and the plant emulator on python-can's virtual bus in lockstep (the same service
+code as the two console commands, through the DBC and the bus).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Sequence
+from typing import Any
+
+from tcu.controllers.slip import CONTROLLERS
+from tcu.errors import ConfigError, TccError
+
+METRIC_ORDER = (
+    "lockup_events", "lockup_time_s", "coupled_time_s", "rms_error_rpm", "max_abs_error_rpm",
+    "tracking_rms_rpm", "isolation_ratio", "min_slip_rpm", "pressure_max_kpa", "tick_us_median",
+    "realtime_factor",
+)
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, float):
+        return "nan" if math.isnan(v) else f"{v:.3g}" if abs(v) < 1000 else f"{v:.0f}"
+    return str(v)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from tcc_tools.runner import RunSpec, run_closed_loop
+
+    spec = RunSpec(controller=args.controller, level_pct=args.level, seed=args.seed, scenario=args.scenario,
+                   duration=args.duration, mismatch_pct=args.mismatch,
+                   torque_signal_error_pct=args.torque_signal_error, cancellation=args.cancellation,
+                   faults=args.faults)
+    result = run_closed_loop(spec, trace=args.trace)
+    m = result.metrics
+    if args.plot:
+        from tcc_tools.plots import plot_run
+
+        plot_run(result.data, args.plot, title=f"{args.controller}, {args.level:g} % disturbance, seed {args.seed}")
+    if args.json:
+        print(json.dumps(m, sort_keys=False, default=float))
+    else:
+        print(f"{m['controller']}  level {m['level_pct']:g} %  seed {m['seed']}  scenario {m['scenario']}  "
+              f"{m['duration_s']:g} s simulated, engaged at {_fmt(m['engaged_at_s'])} s")
+        for k in METRIC_ORDER:
+            print(f"  {k:<20} {_fmt(m[k])}")
+        if m.get("rejected_frames"):
+            print(f"  rejected frames      {m['rejected_frames']}")
+        if args.trace:
+            print(f"  trace                {args.trace}")
+        if args.plot:
+            print(f"  plot                 {args.plot}")
+    return 0
+
+
+def _csv_floats(text: str, what: str) -> list[float]:
+    try:
+        vals = [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise ConfigError(f"{what}: expected comma-separated numbers, got {text!r}") from None
+    if not vals or not all(math.isfinite(v) for v in vals):
+        raise ConfigError(f"{what}: expected finite numbers, got {text!r}")
+    return vals
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from tcc_tools.sweep import SweepSpec, run_sweep
+
+    controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
+    bad = [c for c in controllers if c not in CONTROLLERS]
+    if bad or not controllers:
+        raise ConfigError(f"--controllers: unknown {bad}; choose from {', '.join(CONTROLLERS)}")
+    plants = [p.strip() for p in args.plants.split(",") if p.strip()]
+    if not plants or any(p not in ("thesis", "nonlinear") for p in plants):
+        raise ConfigError("--plants: choose from thesis, nonlinear")
+    if args.seeds < 1:
+        raise ConfigError("--seeds must be >= 1")
+    spec = SweepSpec(
+        controllers=tuple(controllers), levels=tuple(_csv_floats(args.levels, "--levels")), seeds=args.seeds,
+        plants=tuple(plants), mismatch_pct=args.mismatch,
+        torque_signal_errors=tuple(_csv_floats(args.torque_signal_errors, "--torque-signal-errors")),
+        duration=args.duration,
+    )
+    run_sweep(spec, args.out, workers=args.workers, scheduler=args.scheduler, progress=not args.no_progress)
+    return 0
+
+
+def cmd_faults(args: argparse.Namespace) -> int:
+    from tcc_tools.faults import FAULT_SETS
+
+    for name, fs in FAULT_SETS.items():
+        print(f"{name:<14} {fs.description}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="tcc-study", description=__doc__.split("\n\n")[0])
+    sub = p.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("run", help="one closed-loop run on the virtual bus, lockstep")
+    r.add_argument("--controller", choices=CONTROLLERS, default="idobc")
+    r.add_argument("--level", type=float, default=0.0, metavar="PCT", help="thesis disturbance, %% of state RPM")
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--duration", type=float, help="seconds (default: the scenario's)")
+    r.add_argument("--scenario", default="thesis")
+    r.add_argument("--mismatch", type=float, default=0.0, metavar="PCT")
+    r.add_argument("--torque-signal-error", type=float, default=0.0, metavar="PCT")
+    r.add_argument("--cancellation", choices=("steady", "pinv"), default="steady",
+                   help="disturbance cancellation gain: slip-steady-state (default) or the thesis' B+")
+    r.add_argument("--faults", metavar="NAME", help="a built-in fault set (tcc-study faults --list)")
+    r.add_argument("--trace", metavar="FILE", help="write every frame (.log = candump -L, .asc, .blf, ...)")
+    r.add_argument("--plot", metavar="PNG", help="write a figure of the run")
+    r.add_argument("--json", action="store_true", help="print the metric set as one JSON object")
+    r.set_defaults(func=cmd_run)
+    s = sub.add_parser("sweep", help="controllers x levels x seeds x plants")
+    s.add_argument("--controllers", default=",".join(("dopc", "ddobc", "idobc", "pi")))
+    s.add_argument("--levels", default="0,10,25,50,100")
+    s.add_argument("--seeds", type=int, default=3)
+    s.add_argument("--plants", default="thesis,nonlinear")
+    s.add_argument("--mismatch", type=float, default=0.0, metavar="PCT")
+    s.add_argument("--torque-signal-errors", default="0", metavar="PCTS")
+    s.add_argument("--duration", type=float)
+    s.add_argument("--workers", type=int, default=0, help="local processes (default: one per core)")
+    s.add_argument("--scheduler", metavar="ADDRESS", help="run on a Dask distributed scheduler")
+    s.add_argument("--no-progress", action="store_true")
+    s.add_argument("--out", required=True, metavar="DIR")
+    s.set_defaults(func=cmd_sweep)
+    f = sub.add_parser("faults", help="list the built-in fault sets")
+    f.add_argument("--list", action="store_true")
+    f.set_defaults(func=cmd_faults)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        for name in ("level", "mismatch", "torque_signal_error", "duration"):
+            v = getattr(args, name, None)
+            if v is not None and not math.isfinite(v):
+                raise ConfigError(f"--{name.replace('_', '-')} must be a finite number")
+        return int(args.func(args))
+    except TccError as exc:
+        print(f"tcc-study: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,336 @@
+"""The four control laws as pure objects over a :class:`~tcu.linear_model.LinearModel` -- the same code
+runs the thesis form (B = I, C = I, three inputs) and the physical single-input form.
+
+Every core has ``reset(y, u0)`` and ``step(y, r, u_applied, saturated, dt) -> u`` where ``y`` are the
+measurements, ``r`` the references of the tracked outputs ``C_r x``, ``u_applied`` the input actually
+applied over the last step (after the output stage) and ``saturated`` whether it was clamped -- the
+observers integrate the applied input and the estimators freeze while saturated (anti-windup).
+``dt`` is the real time since the last step; integration is split into substeps of at most 1 ms.
+
+Estimator freeze.  ``saturated`` is +1 when the output stage clamped the request from above (p_max or
+the rising rate limit), -1 from below (the stroke-pressure floor), 0 otherwise.  The disturbance
+estimators freeze on +1 only: there the clutch is pushed hardest, can stick, and the capacity (2.5) is
+not the torque transmitted, so the estimate would absorb clutch behaviour instead of the disturbance.
+On -1 the clutch torque is known to be zero, the estimate stays exact, and freezing it would deadlock
+the loop at the floor (measured: DA-DOPC then never left 60+ RPM of slip).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from tcu.controllers.design import (
+    Cancellation,
+    augmented_model,
+    design_regulator,
+    design_uio,
+    observer_gain,
+)
+from tcu.controllers.estimators import EstimatorKind, FirstOrderFilter, ScalarLms, ScalarRls
+from tcu.errors import DesignError
+from tcu.linear_model import FloatArray, LinearModel
+
+MAX_SUBSTEP = 1e-3
+
+
+def _substeps(dt: float) -> tuple[int, float]:
+    n = max(1, math.ceil(dt / MAX_SUBSTEP - 1e-9))
+    return n, dt / n
+
+
+def measured_indices(C: FloatArray) -> list[int]:
+    """States measured directly by a selection matrix ``C`` (rows of the identity)."""
+    idx = []
+    for row in C:
+        nz = np.flatnonzero(np.abs(row) > 0)
+        if len(nz) != 1 or row[nz[0]] != 1.0:
+            raise DesignError("C must select states (rows of the identity)")
+        idx.append(int(nz[0]))
+    return idx
+
+
+def equilibrium_state(model: LinearModel, y: FloatArray, u: FloatArray) -> FloatArray:
+    """State with the measured entries from ``y`` and each unmeasured one at its own row's equilibrium
+    (``x_i' = 0`` given the others): a bumpless starting estimate."""
+    idx = measured_indices(model.C)
+    x = np.zeros(model.A.shape[0])
+    x[idx] = y
+    for i in range(len(x)):
+        if i not in idx:
+            rest = model.A[i] @ x - model.A[i, i] * x[i] + model.B[i] @ u + model.e[i]
+            x[i] = -rest / model.A[i, i]
+    return x
+
+
+def lumped_disturbance(model: LinearModel, W: FloatArray, x: FloatArray, u: FloatArray) -> FloatArray:
+    """Disturbance ``d`` (least squares) that holds ``x`` in equilibrium: ``W d = -(A x + B u + e)``."""
+    return np.asarray(np.linalg.lstsq(W, -(model.A @ x + model.B @ u + model.e), rcond=None)[0])
+
+
+@dataclass
+class CoreRecord:
+    """What a core exposes after each step (for status frames and logs)."""
+
+    x_hat: FloatArray
+    d_hat: FloatArray
+
+
+class DDobcCore:
+    """D-DOBC (4.3)-(4.12): Luenberger observer of ``[x; d]`` (4.5), state feedback, setpoint gain, and
+    disturbance cancellation, ``u = -K x_hat + N r - B_d d_hat`` (4.12)."""
+
+    def __init__(
+        self,
+        model: LinearModel,
+        W: FloatArray,
+        C_r: FloatArray,
+        feedback_poles: list[float],
+        observer_poles: list[float],
+        cancellation: Cancellation = "steady",
+    ) -> None:
+        self.model = model
+        self.W = W
+        self.regulator = design_regulator(model, W, C_r, feedback_poles, cancellation)
+        A_a, B_a, e_a, C_a = augmented_model(model, W)
+        self.L = observer_gain(A_a, C_a, observer_poles)
+        self.F = A_a - self.L @ C_a  # observer error dynamics
+        self.G = np.hstack((B_a, self.L, e_a[:, None]))  # inputs [u; y; 1]
+        self.n = model.A.shape[0]
+        self.z = np.zeros(A_a.shape[0])
+
+    def reset(self, y: FloatArray, u0: FloatArray) -> None:
+        x0 = equilibrium_state(self.model, y, u0)
+        self.z = np.concatenate((x0, lumped_disturbance(self.model, self.W, x0, u0)))
+
+    @property
+    def record(self) -> CoreRecord:
+        return CoreRecord(self.z[: self.n], self.z[self.n :])
+
+    def step(self, y: FloatArray, r: FloatArray, u_applied: FloatArray, saturated: int, dt: float) -> FloatArray:
+        n, h = _substeps(dt)
+        inputs = np.concatenate((u_applied, y, (1.0,)))
+        drive = self.G @ inputs
+        z = self.z
+        d_frozen = z[self.n :].copy() if saturated > 0 else None
+        for _ in range(n):
+            z = z + h * (self.F @ z + drive)  # (4.5), Euler
+        if d_frozen is not None:
+            z[self.n :] = d_frozen
+        self.z = z
+        return self.regulator.law(z[: self.n], r, z[self.n :])
+
+
+class IDobcCore:
+    """I-DOBC (5.2)-(5.43): unknown input observer for ``x_bar``, SVF + RLS/LMS for ``d_hat`` per
+    disturbed channel, and the combined law ``u = -K x + N r - B_d d_hat`` (5.43).
+
+    ``x_hat = x_bar``: the UIO converges to ``x`` (its error obeys ``e' = N e`` by (5.7)-(5.9)), so we do
+    not subtract ``d_hat`` from it as (5.1) suggests -- ``x`` (rad/s) and ``d`` (rad/s^2) have different
+    units and the subtraction would bias the feedback.
+    """
+
+    def __init__(
+        self,
+        model: LinearModel,
+        W: FloatArray,
+        C_r: FloatArray,
+        feedback_poles: list[float],
+        uio_rates: list[float],
+        svf_pole: float,
+        estimator: EstimatorKind = "rls",
+        rls_forgetting: float = 0.995,
+        lms_mu: float = 0.05,
+        cancellation: Cancellation = "steady",
+    ) -> None:
+        if not svf_pole > 0:
+            raise DesignError(f"SVF pole p must be > 0 rad/s, got {svf_pole}")
+        self.model = model
+        self.W = W
+        self.regulator = design_regulator(model, W, C_r, feedback_poles, cancellation)
+        self.uio = design_uio(model, W, uio_rates)
+        self.channels = [int(np.flatnonzero(col)[0]) for col in W.T]
+        self.p = svf_pole
+        n, m = model.A.shape[0], model.B.shape[1]
+        self.n = n
+        self.x_filters = [FirstOrderFilter(svf_pole) for _ in range(n)]
+        self.u_filters = [FirstOrderFilter(svf_pole) for _ in range(m)]
+        self.one_filter = FirstOrderFilter(svf_pole)
+        self.estimators: list[ScalarRls | ScalarLms] = [
+            ScalarRls(lam=rls_forgetting) if estimator == "rls" else ScalarLms(mu=lms_mu) for _ in self.channels
+        ]
+        self._A = [[float(v) for v in row] for row in model.A]
+        self._B = [[float(v) for v in row] for row in model.B]
+        self._e = [float(v) for v in model.e]
+        u = self.uio
+        self._wdrive = np.hstack((u.J, u.H, u.Ye[:, None]))
+        self.w = np.zeros(n)
+        self.x_bar = np.zeros(n)
+        self.d_hat = np.zeros(len(self.channels))
+
+    def reset(self, y: FloatArray, u0: FloatArray) -> None:
+        x0 = equilibrium_state(self.model, y, u0)
+        self.w = x0 - self.uio.G @ y
+        self.x_bar = x0
+        for f, v in zip(self.x_filters, x0, strict=True):
+            f.reset(float(v))
+        for f, v in zip(self.u_filters, u0, strict=True):
+            f.reset(float(v))
+        self.one_filter.reset(1.0)
+        d0 = lumped_disturbance(self.model, self.W, x0, u0)
+        for est, d in zip(self.estimators, d0, strict=True):
+            est.theta0 = float(d)
+            est.reset()
+        self.d_hat = d0
+
+    @property
+    def record(self) -> CoreRecord:
+        return CoreRecord(self.x_bar, self.d_hat)
+
+    def step(self, y: FloatArray, r: FloatArray, u_applied: FloatArray, saturated: int, dt: float) -> FloatArray:
+        n, h = _substeps(dt)
+        drive = self._wdrive @ np.concatenate((y, u_applied, (1.0,)))
+        w = self.w
+        N = self.uio.N
+        for _ in range(n):
+            w = w + h * (N @ w + drive)  # (5.3), Euler
+        self.w = w
+        x_bar = w + self.uio.G @ y  # (5.2)
+        self.x_bar = x_bar
+        xb = [float(v) for v in x_bar]
+        xf = [f.step(v, dt) for f, v in zip(self.x_filters, xb, strict=True)]  # (5.22)
+        uf = [f.step(float(v), dt) for f, v in zip(self.u_filters, u_applied, strict=True)]  # (5.24)
+        one_f = self.one_filter.step(1.0, dt)  # (5.25)
+        p = self.p
+        A, B, e = self._A, self._B, self._e
+        for k, i in enumerate(self.channels):
+            dxf = xb[i] - p * xf[i]  # (5.23) D x / F without a derivative
+            z = dxf - sum(A[i][j] * xf[j] for j in range(self.n)) - sum(
+                B[i][j] * uf[j] for j in range(len(uf))
+            ) - e[i] * one_f  # (5.27)
+            if saturated <= 0:
+                self.d_hat[k] = self.estimators[k].step(z, one_f, dt)  # (5.31)-(5.36)
+        return self.regulator.law(x_bar, r, self.d_hat)
+
+
+class DopcCore:
+    """DA-DOPC (3.2)-(3.19): one-step-ahead law with Q/R weighting and an LMS disturbance estimate.
+
+    (3.14) is printed with ``(R - B^T C^T Q C B)^{-1}``; minimising (3.3) gives ``+`` (the Hessian is
+    ``2 (R + B^T C^T Q C B)``).  We use, with the Euler model (2.42)-(2.44) at the actual dt,
+
+        u(k) = (R + B^T C^T Q C B)^{-1} B^T C^T Q (y*(k+1) - C A x(k) - C e - d_hat(k))      (3.14)
+
+    LMS (3.18)-(3.19).  The text: the estimate is updated from "the error between the reference output
+    y*(k) and the actual output y(k)".  We implement exactly that, ``d_hat(k+1) = d_hat(k) + mu (y(k) -
+    y*(k))``, with the sign that makes ``d_hat`` the disturbance *as predicted* in (3.14) (a slip above
+    target means an unexplained push upwards).  The printed (3.18) mixes in the model prediction, which
+    with ``R > 0`` leaves a steady offset of ``rho/(1-rho)`` times the model's per-step drift (measured:
+    60+ RPM on the nonlinear plant); the tracking-error form is offset-free.  ``d_hat`` lives in output
+    space, per step.  Weighting: ``Q = I``, ``R = ||C_r B||^2 / q_over_r`` -- in the thesis form
+    (``C_r B = I``) exactly the thesis' Q/R ratio; in the physical form the same ratio gives the same
+    closed-loop contraction per step.  Unmeasured states are integrated open loop from their own rows.
+    """
+
+    def __init__(self, model: LinearModel, C_r: FloatArray, q_over_r: float, mu: float) -> None:
+        if not (q_over_r > 0 and 0.0 < mu < 1.0):
+            raise DesignError(f"DA-DOPC needs Q/R > 0 and 0 < mu < 1, got {q_over_r}, {mu}")
+        self.model = model
+        self.C_r = C_r
+        self.idx = measured_indices(model.C)
+        self.unmeasured = [i for i in range(model.A.shape[0]) if i not in self.idx]
+        crb = C_r @ model.B
+        self.R = float(np.sum(crb**2) / crb.shape[0]) / q_over_r * np.eye(model.B.shape[1])
+        self.mu = mu
+        self._gain_dt = -1.0
+        self._gain = np.zeros((model.B.shape[1], C_r.shape[0]))
+        self.x = np.zeros(model.A.shape[0])
+        self.d_hat = np.zeros(C_r.shape[0])
+        self._last_r: FloatArray | None = None
+
+    def reset(self, y: FloatArray, u0: FloatArray) -> None:
+        self.x = equilibrium_state(self.model, y, u0)
+        self.d_hat = np.zeros(self.C_r.shape[0])
+        self._last_r = None
+
+    @property
+    def record(self) -> CoreRecord:
+        return CoreRecord(self.x, self.d_hat)
+
+    def _gain_for(self, dt: float) -> FloatArray:
+        if dt != self._gain_dt:
+            cb = self.C_r @ (dt * self.model.B)
+            self._gain = np.linalg.solve(self.R + cb.T @ cb, cb.T)  # (3.14), Q = I
+            self._gain_dt = dt
+        return self._gain
+
+    def step(self, y: FloatArray, r: FloatArray, u_applied: FloatArray, saturated: int, dt: float) -> FloatArray:
+        m = self.model
+        x = self.x
+        x_new = x.copy()
+        x_new[self.idx] = y
+        for i in self.unmeasured:  # open-loop reconstruction of unmeasured states
+            x_new[i] = x[i] + dt * (m.A[i] @ x + m.B[i] @ u_applied + m.e[i])
+        self.x = x_new
+        if self._last_r is not None and saturated <= 0:
+            self.d_hat = self.d_hat + self.mu * (self.C_r @ x_new - self._last_r)  # (3.18)-(3.19)
+        self._last_r = r
+        free = self.C_r @ (x_new + dt * (m.A @ x_new + m.e)) + self.d_hat  # C A_bar x + C e_bar + d_hat
+        return np.asarray(self._gain_for(dt) @ (r - free))
+
+
+class PiCore:
+    """PI on the tracked outputs with conditional-integration anti-windup (production TCUs, thesis [5]).
+
+    Each output is treated as ``y' = -a y + g u``; ``a`` is the tracked output's own model pole
+    (``-C_r A C_r^+``, diagonal) and ``g = C_r B``; gains ``k_p = 2 zeta w_n - a``, ``k_i = w_n^2`` give
+    ``s^2 + 2 zeta w_n s + w_n^2``: ``u = g^+ (k_p e + k_i integral e)``.
+    """
+
+    def __init__(self, model: LinearModel, C_r: FloatArray, bandwidth: float, damping: float) -> None:
+        if not (bandwidth > 0 and damping > 0):
+            raise DesignError("PI needs bandwidth > 0 rad/s and damping > 0")
+        self.model = model
+        self.C_r = C_r
+        self.idx = measured_indices(model.C)
+        a = -np.diag(C_r @ model.A @ np.linalg.pinv(C_r))
+        self.kp = np.maximum(2.0 * damping * bandwidth - a, 0.1 * bandwidth)
+        self.ki = np.full(C_r.shape[0], bandwidth**2)
+        self.g_pinv = np.linalg.pinv(C_r @ model.B)
+        self.integral = np.zeros(C_r.shape[0])
+        self.x = np.zeros(model.A.shape[0])
+
+    def reset(self, y: FloatArray, u0: FloatArray, integral_input: FloatArray | None = None) -> None:
+        """Start with the integrator holding the input ``integral_input`` (bumpless), default none."""
+        self.x = equilibrium_state(self.model, y, u0)
+        self.integral = np.zeros(self.C_r.shape[0])
+        if integral_input is not None:
+            self.integral = np.linalg.lstsq(self.g_pinv, integral_input, rcond=None)[0] / self.ki
+
+    @property
+    def record(self) -> CoreRecord:
+        return CoreRecord(self.x, self.ki * self.integral)
+
+    def step(self, y: FloatArray, r: FloatArray, u_applied: FloatArray, saturated: int, dt: float) -> FloatArray:
+        m = self.model
+        x = self.x.copy()
+        x[self.idx] = y
+        for i in range(len(x)):
+            if i not in self.idx:
+                x[i] = self.x[i] + dt * (m.A[i] @ self.x + m.B[i] @ u_applied + m.e[i])
+        self.x = x
+        err = r - self.C_r @ x
+        increment = err * dt
+        if saturated:
+            # conditional integration: hold only the channels whose increment pushes further into the
+            # clamp (``saturated`` is +1 when the applied input was clamped from above, -1 from below)
+            push = np.sign(self.g_pinv @ (self.ki * increment))
+            if push.size == 1:
+                if float(push[0]) == float(saturated):
+                    increment = np.zeros_like(increment)
+            else:
+                increment = np.where(push == float(saturated), 0.0, increment)
+        self.integral = self.integral + increment
+        return np.asarray(self.g_pinv @ (self.kp * err + self.ki * self.integral))

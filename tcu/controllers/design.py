@@ -1,0 +1,204 @@
+"""Design computations shared by the controllers: pole placement on the controllable subspace, the
+setpoint gain (4.9)-(4.11), observer gains, and the unknown-input observer of Section 5.2.
+
+All functions are pure and validate first: a design that cannot be done raises :class:`DesignError`
+with the reason (rank, stability), the way python-control's ``statefbk`` does.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+from typing import Literal
+
+import control
+import numpy as np
+
+from tcu.errors import DesignError
+from tcu.linear_model import FloatArray, LinearModel, controllable_subspace, observability_matrix
+
+Cancellation = Literal["steady", "pinv"]
+
+
+def _place(A: FloatArray, B: FloatArray, poles: list[float] | FloatArray) -> FloatArray:
+    poles = np.asarray(poles, dtype=float)
+    if len(poles) != A.shape[0]:
+        raise DesignError(f"need {A.shape[0]} poles, got {len(poles)}")
+    if np.any(poles.real >= 0):
+        raise DesignError(f"requested poles must be in the open left half plane, got {poles}")
+    try:
+        with warnings.catch_warnings():
+            # scipy's YT robustness iteration may stop early; the poles are still placed (tests check it)
+            warnings.filterwarnings("ignore", message="Convergence was not reached")
+            return np.asarray(control.place(A, B, poles), dtype=float)
+    except Exception as exc:  # python-control raises ValueError / ControlDimension / slycot errors
+        raise DesignError(f"pole placement failed: {exc}") from exc
+
+
+@dataclass(frozen=True)
+class RegulatorDesign:
+    """State feedback on the reachable subspace plus the setpoint/disturbance feedforward.
+
+    With ``V`` an orthonormal basis of the reachable subspace and ``w_hat`` its complement (the total-
+    momentum direction in the physical form), ``z = V^T x`` obeys
+
+        z' = A_c z + B_c u + A_cm m + V^T (e + W d),     m = w_hat^T x  (not reachable)
+
+    The steady state for tracking ``C_r x = r`` at the current ``m`` and disturbance estimate solves the
+    square system (4.9)-(4.10) on the reduced model,
+
+        [[A_c, B_c], [C_r V, 0]] [z_ss; u_ss] = [-(A_cm m + V^T (e + W d)); r - C_r w_hat m]
+
+    and the law is ``u = u_ss - K_c (z - z_ss)`` ((4.12) / (5.43) with ``N`` folded into ``u_ss``).
+    With ``cancellation="pinv"`` the disturbance is left out of that system and cancelled instead by the
+    thesis' ``u_d = -B^+ W d`` (4.7), (5.42).  In the thesis form (B = I) both coincide.
+    """
+
+    V: FloatArray
+    w_hat: FloatArray | None
+    K_c: FloatArray
+    K: FloatArray
+    M_inv: FloatArray
+    A_cm: FloatArray
+    VtW: FloatArray
+    Vte: FloatArray
+    CrV: FloatArray
+    Crw: FloatArray
+    B_pinv_W: FloatArray
+    n_reach: int
+    cancellation: Cancellation
+
+    def law(self, x: FloatArray, r: FloatArray, d: FloatArray) -> FloatArray:
+        """Input ``u`` for state estimate ``x``, reference ``r`` and disturbance estimate ``d``."""
+        nr = self.n_reach
+        m = float(self.w_hat @ x) if self.w_hat is not None else 0.0
+        rhs_top = -(self.A_cm * m + self.Vte)
+        if self.cancellation == "steady":
+            rhs_top = rhs_top - self.VtW @ d
+        rhs = np.concatenate((rhs_top, r - self.Crw * m))
+        sol = self.M_inv @ rhs
+        z_ss, u_ss = sol[:nr], sol[nr:]
+        u = u_ss - self.K_c @ (self.V.T @ x - z_ss)
+        if self.cancellation == "pinv":
+            u = u - self.B_pinv_W @ d
+        return np.asarray(u)
+
+
+def design_regulator(
+    model: LinearModel,
+    W: FloatArray,
+    C_r: FloatArray,
+    poles: list[float],
+    cancellation: Cancellation = "steady",
+) -> RegulatorDesign:
+    """Place the reachable closed-loop poles of ``(A, B)`` at ``poles`` and build the tracking law."""
+    A, B = model.A, model.B
+    V = controllable_subspace(A, B)
+    n, nr = A.shape[0], V.shape[1]
+    if nr < n:
+        q, _ = np.linalg.qr(np.hstack((V, np.eye(n))))
+        w_hat: FloatArray | None = q[:, nr]
+        w_hat = w_hat / np.linalg.norm(w_hat)
+        if np.linalg.norm(V.T @ w_hat) > 1e-9:
+            raise DesignError("could not complete the reachable basis")
+        A_cm = V.T @ A @ w_hat
+        Crw = C_r @ w_hat
+    else:
+        w_hat = None
+        A_cm = np.zeros(nr)
+        Crw = np.zeros(C_r.shape[0])
+    A_c = V.T @ A @ V
+    B_c = V.T @ B
+    K_c = _place(A_c, B_c, poles)
+    CrV = C_r @ V
+    m_in = B.shape[1]
+    top = np.hstack((A_c, B_c))
+    bottom = np.hstack((CrV, np.zeros((C_r.shape[0], m_in))))
+    M = np.vstack((top, bottom))
+    if M.shape[0] != M.shape[1]:
+        raise DesignError(f"tracking {C_r.shape[0]} outputs with {m_in} inputs on {nr} reachable states is not square")
+    if abs(np.linalg.det(M)) < 1e-12 * max(1.0, np.abs(M).max() ** M.shape[0]):
+        raise DesignError("the tracked output has a transmission zero at s = 0: no setpoint gain (4.9)-(4.11)")
+    return RegulatorDesign(
+        V=V,
+        w_hat=w_hat,
+        K_c=K_c,
+        K=K_c @ V.T,
+        M_inv=np.linalg.inv(M),
+        A_cm=A_cm,
+        VtW=V.T @ W,
+        Vte=V.T @ model.e,
+        CrV=CrV,
+        Crw=Crw,
+        B_pinv_W=np.linalg.pinv(B) @ W,
+        n_reach=nr,
+        cancellation=cancellation,
+    )
+
+
+def augmented_model(model: LinearModel, W: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """(4.5): ``[x; d]' = [[A, W], [0, 0]] [x; d] + [B; 0] u + [e; 0]``, ``y = [C, 0] [x; d]``.
+
+    The disturbance model is a constant (``F = 0`` in continuous time): the thesis' "F = identity for
+    unity gain" is the discrete-time identity ``d(k+1) = d(k)``, which is the same model.
+    """
+    n, nd = model.A.shape[0], W.shape[1]
+    A_a = np.block([[model.A, W], [np.zeros((nd, n)), np.zeros((nd, nd))]])
+    B_a = np.vstack((model.B, np.zeros((nd, model.B.shape[1]))))
+    e_a = np.concatenate((model.e, np.zeros(nd)))
+    C_a = np.hstack((model.C, np.zeros((model.C.shape[0], nd))))
+    return A_a, B_a, e_a, C_a
+
+
+def observer_gain(A: FloatArray, C: FloatArray, poles: list[float]) -> FloatArray:
+    """Luenberger gain ``L`` with ``eig(A - L C) = poles`` (by duality; (4.3))."""
+    rank = np.linalg.matrix_rank(observability_matrix(A, C))
+    if rank < A.shape[0]:
+        raise DesignError(f"(A, C) is not observable (rank {rank} < {A.shape[0]}): cannot place observer poles")
+    return _place(A.T, C.T, poles).T
+
+
+@dataclass(frozen=True)
+class UioDesign:
+    """Unknown input observer (5.2)-(5.15): ``w' = N w + J y + H u + Y e``, ``x_bar = w + G y``."""
+
+    G: FloatArray
+    Y: FloatArray
+    S: FloatArray
+    N: FloatArray
+    H: FloatArray
+    J: FloatArray
+    Ye: FloatArray
+
+
+def design_uio(model: LinearModel, W: FloatArray, rates: list[float]) -> UioDesign:
+    """Section 5.2's four steps.
+
+    1. ``G = W (C W)^+`` (5.10), ``Y = I - G C`` (5.12); requires ``rank(C W) = rank(W)``.
+    2. ``S`` such that ``N = Y A - S C`` (5.13) is stable.  We take
+       ``S = Y A C^+ + C^+ Lambda`` so that ``N = Y A (I - C^+ C) - C^+ Lambda C``: the measured
+       directions get the eigenvalues ``-rates`` and the unmeasured ones keep those of ``Y A`` restricted
+       to them (the stator row, -9.8 1/s here), which must be stable.
+    3. ``H = Y B`` (5.11).
+    4. ``J = S + N G`` -- (5.14) solved for J; the printed (5.15) "J = L + N E" uses other letters for it.
+
+    The affine term ``e`` of the model enters ``w`` through ``Y`` like the input does (``Y e``).
+    """
+    A, B, C = model.A, model.B, model.C
+    CW = C @ W
+    if np.linalg.matrix_rank(CW) != np.linalg.matrix_rank(W):
+        raise DesignError("UIO needs rank(C W) = rank(W): the unknown inputs must be seen by the outputs")
+    G = W @ np.linalg.pinv(CW)
+    n = A.shape[0]
+    Y = np.eye(n) - G @ C
+    rates_arr = np.asarray(rates, dtype=float)
+    if len(rates_arr) != C.shape[0] or np.any(rates_arr <= 0):
+        raise DesignError(f"UIO needs {C.shape[0]} positive rates, got {rates}")
+    C_pinv = np.linalg.pinv(C)
+    S = Y @ A @ C_pinv + C_pinv @ np.diag(rates_arr)
+    N = Y @ A - S @ C
+    if np.any(np.linalg.eigvals(N).real >= 0):
+        raise DesignError(f"UIO error dynamics N = YA - SC are not stable: eig {np.linalg.eigvals(N)}")
+    H = Y @ B
+    J = S + N @ G
+    return UioDesign(G=G, Y=Y, S=S, N=N, H=H, J=J, Ye=Y @ model.e)

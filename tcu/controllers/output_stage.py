@@ -1,0 +1,79 @@
+"""One output stage for every controller: clutch torque -> apply pressure by inverting (2.5),
+saturation to [0, p_max], a rate limit, and the saturation sign fed back for anti-windup.
+
+(2.5) ``T = mu n r (A p - F_s) tanh(slip/alpha)``.  The TCU inverts the *capacity*
+``mu n r (A p - F_s)`` and does not divide by ``tanh``: near zero slip that division would command
+full pressure and lock the clutch -- exactly what slip control must avoid.  A torque request <= 0 maps
+to the stroke pressure ``F_s / A`` (zero torque, piston kept filled so the next apply has no dead time).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from tcu.errors import ConfigError
+from tcu.params import ClutchParams
+
+
+@dataclass(frozen=True)
+class StageOutput:
+    pressure: float
+    """Commanded apply pressure, Pa, always finite and within [0, p_max]."""
+    applied_torque: float
+    """Clutch torque capacity the commanded pressure gives, N·m."""
+    saturation: int
+    """+1 clamped from above (p_max or rising rate), -1 from below (floor or falling rate), 0 none."""
+    nonfinite: bool
+    """The request was NaN/inf: the output went to 0 Pa."""
+
+
+class OutputStage:
+    """Pure object; ``step(torque_request, dt)``."""
+
+    def __init__(self, clutch: ClutchParams, rate_limit: float = 100e5, p_max: float | None = None) -> None:
+        if not (math.isfinite(rate_limit) and rate_limit > 0):
+            raise ConfigError(f"output stage rate limit must be > 0 Pa/s, got {rate_limit!r}")
+        self.clutch = clutch
+        self.rate_limit = rate_limit
+        self.p_max = clutch.p_max if p_max is None else p_max
+        self.p_stroke = clutch.spring_force / clutch.piston_area
+        self._k = clutch.torque_per_newton * clutch.piston_area  # N·m per Pa above stroke
+        self.pressure = 0.0
+
+    def reset(self, pressure: float = 0.0) -> None:
+        self.pressure = min(max(pressure, 0.0), self.p_max) if math.isfinite(pressure) else 0.0
+
+    def torque_to_pressure(self, torque: float) -> float:
+        """Inverse capacity of (2.5), Pa; ``p_stroke`` for torque <= 0."""
+        return self.p_stroke + max(torque, 0.0) / self._k
+
+    def capacity(self, pressure: float) -> float:
+        """Capacity of (2.5) at ``pressure`` Pa, N·m (tanh = 1)."""
+        return max(pressure - self.p_stroke, 0.0) * self._k
+
+    def step(self, torque_request: float, dt: float) -> StageOutput:
+        if not math.isfinite(torque_request) or not math.isfinite(dt):
+            self.pressure = 0.0
+            return StageOutput(0.0, 0.0, -1, True)
+        target = self.torque_to_pressure(torque_request)
+        return self.ramp_to(target, self.rate_limit, dt, floor=self.p_stroke)
+
+    def ramp_to(self, target: float, rate: float, dt: float, floor: float = 0.0) -> StageOutput:
+        """Move the pressure towards ``target`` Pa at most ``rate`` Pa/s, within [0, p_max]."""
+        if not (math.isfinite(target) and math.isfinite(rate) and math.isfinite(dt)):
+            self.pressure = 0.0
+            return StageOutput(0.0, 0.0, -1, True)
+        sat = 0
+        lo = min(max(floor, 0.0), self.p_max)
+        if target > self.p_max:
+            target, sat = self.p_max, 1
+        elif target < lo:
+            target, sat = lo, -1
+        step = max(rate, 0.0) * max(dt, 0.0)
+        if target > self.pressure + step:
+            target, sat = self.pressure + step, 1
+        elif target < self.pressure - step:
+            target, sat = self.pressure - step, -1
+        self.pressure = min(max(target, 0.0), self.p_max)
+        return StageOutput(self.pressure, self.capacity(self.pressure), sat, False)

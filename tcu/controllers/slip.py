@@ -1,0 +1,278 @@
+"""Controllers in the form the TCU runs, and in the thesis' form for the study.
+
+:func:`make_slip_controller` builds one of ``idobc``, ``ddobc``, ``dopc``, ``pi`` for the physical
+single-input plant from the TCU's nominal model: one input (clutch torque, then pressure through the
+shared :class:`OutputStage`), pump and turbine speed measured, stator estimated.
+:func:`make_thesis_controller` builds the same laws on the thesis' ``B = I, C = I`` model.
+
+Design choices (physical form, from the nominal model only -- never from the emulator's parameters)
+-------------------------------------------------------------------------------------------------
+* Feedback: the slip mode's pole is moved to ``-slip_pole`` (15 rad/s: a 67 ms time constant, 3x slower
+  than the ~25 ms hydraulic lag + delay the nominal model does not contain); the other reachable pole
+  (the stator mode, -9.8 1/s) is kept where it is -- moving it would need large gains on an estimated
+  state.  The total-momentum mode is not reachable and is left alone (design notes §2).
+* Disturbances: on the pump and turbine rows (``W = [e1 e2]``) -- with two measurements at most two
+  disturbance channels are observable.
+* Observer / SVF bandwidths stay below the firing frequency (40-50 Hz, 250-310 rad/s) so the
+  cancellation does not chase the very pulses slip mode is meant to absorb in the converter.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from tcu.controllers.core import DDobcCore, DopcCore, IDobcCore, PiCore
+from tcu.controllers.design import Cancellation
+from tcu.controllers.estimators import EstimatorKind
+from tcu.controllers.output_stage import OutputStage
+from tcu.errors import ConfigError
+from tcu.faults import Fault
+from tcu.linear_model import SLIP_ROW, FloatArray, LinearModel, physical_form, thesis_form
+from tcu.params import NominalModel, TorqueConverterParams
+
+ControllerName = Literal["idobc", "ddobc", "dopc", "pi"]
+CONTROLLERS: tuple[ControllerName, ...] = ("idobc", "ddobc", "dopc", "pi")
+CONTROLLER_CODES = {"pi": 0, "dopc": 1, "ddobc": 2, "idobc": 3}
+"""Values of ``TCU_STATUS.ActiveController`` (the DBC's VAL_ table)."""
+
+Core = DDobcCore | IDobcCore | DopcCore | PiCore
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Tuning of every controller (physical form defaults), validated."""
+
+    slip_pole: float = 15.0
+    """rad/s, closed-loop slip pole of the state-feedback designs."""
+    observer_poles: tuple[float, ...] = (-40.0, -45.0, -50.0, -55.0, -60.0)
+    """D-DOBC augmented observer poles, rad/s (5 = 3 states + 2 disturbances)."""
+    uio_rates: tuple[float, ...] = (100.0, 100.0)
+    """I-DOBC UIO error rates of the measured directions, 1/s."""
+    svf_pole: float = 30.0
+    """I-DOBC state-variable filter pole p, rad/s (about 5 Hz, below the firing frequency)."""
+    estimator: EstimatorKind = "rls"
+    rls_forgetting: float = 0.99
+    lms_mu: float = 0.01
+    cancellation: Cancellation = "steady"
+    """``steady``: the gain that cancels the disturbance's effect on slip; ``pinv``: the thesis' B^+."""
+    dopc_q_over_r: float = 3.0e4
+    """Thesis' 'slow' Q/R (Chapter 6); normalised so it gives the same per-step contraction here."""
+    dopc_mu: float = 0.02
+    pi_bandwidth: float = 8.0
+    pi_damping: float = 0.9
+    rate_limit: float = 100e5
+    """Output stage pressure rate limit, Pa/s (100 bar/s)."""
+
+    def __post_init__(self) -> None:
+        for name in ("slip_pole", "svf_pole", "dopc_q_over_r", "pi_bandwidth", "pi_damping", "rate_limit"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ConfigError(f"controller config: {name} must be a finite positive number, got {v!r}")
+        if not 0.0 < self.rls_forgetting <= 1.0:
+            raise ConfigError("controller config: rls_forgetting must be in (0, 1]")
+        for name in ("lms_mu", "dopc_mu"):
+            if not 0.0 < getattr(self, name) < 1.0:
+                raise ConfigError(f"controller config: {name} must be in (0, 1)")
+        if any((not math.isfinite(p)) or p >= 0 for p in self.observer_poles):
+            raise ConfigError("controller config: observer poles must be finite and negative")
+        if self.cancellation not in ("steady", "pinv"):
+            raise ConfigError("controller config: cancellation must be 'steady' or 'pinv'")
+        if self.estimator not in ("rls", "lms"):
+            raise ConfigError("controller config: estimator must be 'rls' or 'lms'")
+
+
+PHYSICAL_W: FloatArray = np.array([[1.0, 0.0], [0.0, 1.0], [0.0, 0.0]])
+
+
+def _stator_pole(model: LinearModel) -> float:
+    """Open-loop reachable eigenvalue that is not the slip mode (the stator mode)."""
+    from tcu.linear_model import controllable_subspace
+
+    V = controllable_subspace(model.A, model.B)
+    eig = np.linalg.eigvals(V.T @ model.A @ V).real
+    return float(eig.min())
+
+
+def physical_core(name: ControllerName, model: LinearModel, cfg: ControllerConfig) -> Core:
+    """The core of controller ``name`` for the physical single-input model."""
+    C_r = SLIP_ROW[None, :]
+    poles = [-cfg.slip_pole, _stator_pole(model)]
+    if name == "ddobc":
+        return DDobcCore(model, PHYSICAL_W, C_r, poles, list(cfg.observer_poles), cfg.cancellation)
+    if name == "idobc":
+        return IDobcCore(
+            model, PHYSICAL_W, C_r, poles, list(cfg.uio_rates), cfg.svf_pole, cfg.estimator,
+            cfg.rls_forgetting, cfg.lms_mu, cfg.cancellation,
+        )
+    if name == "dopc":
+        return DopcCore(model, C_r, cfg.dopc_q_over_r, cfg.dopc_mu)
+    if name == "pi":
+        return PiCore(model, C_r, cfg.pi_bandwidth, cfg.pi_damping)
+    raise ConfigError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}")
+
+
+@dataclass
+class ControlRecord:
+    """One tick of a slip controller, SI (the TCU's log record)."""
+
+    pressure: float = 0.0
+    torque_request: float = 0.0
+    applied_torque: float = 0.0
+    saturation: int = 0
+    disturbance: float = 0.0
+    """Estimated slip disturbance as the clutch torque that cancels it, N·m."""
+    faults: Fault = Fault.NONE
+
+
+@dataclass
+class SlipController:
+    """Physical-form controller: a core, engine-torque feedforward (PI only) and the output stage.
+
+    Pure object.  ``step`` never raises: a non-finite input, state or output releases the clutch
+    (0 Pa) and sets :attr:`Fault.CONTROLLER_NONFINITE`; the caller resets it before reuse.
+    """
+
+    name: ControllerName
+    core: Core
+    model: LinearModel
+    stage: OutputStage
+    feedforward: bool
+    _applied: float = 0.0
+    _saturation: int = 0
+    _slip_gain: float = field(init=False, default=0.0)
+    record: ControlRecord = field(default_factory=ControlRecord)
+
+    def __post_init__(self) -> None:
+        self._slip_gain = float(-(SLIP_ROW @ self.model.B)[0])
+        self._pump_row = self.model.A[0].copy()
+        self._pump_inertia = float(self.model.inertias[0])
+
+    @property
+    def code(self) -> int:
+        return CONTROLLER_CODES[self.name]
+
+    def reset(self, omega_p: float, omega_t: float, pressure: float, engine_torque: float = math.nan) -> None:
+        """Bumpless start from measured speeds and the pressure currently applied."""
+        self.stage.reset(pressure)
+        self._applied = self.stage.capacity(self.stage.pressure)
+        self._saturation = 0
+        y = np.array([omega_p, omega_t])
+        u0 = np.array([self._applied])
+        if isinstance(self.core, PiCore):
+            self.core.reset(y, u0)
+            ff = self._feedforward(self.core.x, engine_torque)
+            self.core.reset(y, u0, integral_input=np.array([self._applied - ff]))
+        else:
+            self.core.reset(y, u0)
+        self.record = ControlRecord(pressure=self.stage.pressure, applied_torque=self._applied)
+
+    def _feedforward(self, x: FloatArray, engine_torque: float) -> float:
+        """``T_ff = T_engine + J_p (A_1 x + e_1)``: the clutch torque that balances the pump shaft in the
+        nominal model (the nominal fluid torque at Q0 is larger than the true one -- a conservative,
+        slip-increasing error the integrator removes)."""
+        if not (self.feedforward and math.isfinite(engine_torque)):
+            return 0.0
+        fluid = self._pump_inertia * (float(self._pump_row @ x) + float(self.model.e[0]))
+        return max(engine_torque + fluid, 0.0)
+
+    def step(self, omega_p: float, omega_t: float, slip_target: float, engine_torque: float, dt: float) -> ControlRecord:
+        """One control tick: measured speeds (rad/s), slip target (rad/s), broadcast engine torque
+        (N·m, NaN when unknown) and the real ``dt`` (s).  Returns the record with the pressure (Pa)."""
+        rec = self.record
+        faults = Fault.NONE
+        try:
+            if not (math.isfinite(omega_p) and math.isfinite(omega_t) and math.isfinite(slip_target) and dt > 0):
+                raise FloatingPointError
+            u = self.core.step(
+                np.array([omega_p, omega_t]), np.array([slip_target]), np.array([self._applied]),
+                self._saturation, dt,
+            )
+            request = float(u[0])
+            if isinstance(self.core, PiCore):
+                request += self._feedforward(self.core.x, engine_torque)
+            out = self.stage.step(request, dt)
+            if out.nonfinite:
+                raise FloatingPointError
+        except (FloatingPointError, ValueError, ArithmeticError, np.linalg.LinAlgError):
+            self.stage.reset(0.0)
+            self._applied, self._saturation = 0.0, 0
+            rec.pressure, rec.torque_request, rec.applied_torque = 0.0, math.nan, 0.0
+            rec.saturation, rec.faults = 0, Fault.CONTROLLER_NONFINITE
+            return rec
+        self._applied, self._saturation = out.applied_torque, out.saturation
+        if out.saturation:
+            faults |= Fault.OUTPUT_SATURATED
+        rec.pressure, rec.torque_request, rec.applied_torque = out.pressure, request, out.applied_torque
+        rec.saturation, rec.faults = out.saturation, faults
+        rec.disturbance = self._disturbance(dt)
+        return rec
+
+    def _disturbance(self, dt: float) -> float:
+        core = self.core
+        d = core.record.d_hat
+        if isinstance(core, (DDobcCore, IDobcCore)):
+            slip_acc = float(d[0] - d[1])  # C_s W d
+            value = slip_acc / self._slip_gain
+        elif isinstance(core, DopcCore):
+            value = -float((core._gain_for(dt) @ d)[0])  # the clutch torque the estimate commands
+        else:
+            value = float(-(core.g_pinv @ (core.ki * core.integral))[0]) if core.integral.size else 0.0
+        return value if math.isfinite(value) else 0.0
+
+
+def make_slip_controller(
+    name: str, nominal: NominalModel | None = None, config: ControllerConfig | None = None
+) -> SlipController:
+    """Build the physical-form controller ``name`` from the TCU's nominal model."""
+    if name not in CONTROLLERS:
+        raise ConfigError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}")
+    nominal = nominal or NominalModel()
+    cfg = config or ControllerConfig()
+    model = physical_form(nominal)
+    core = physical_core(name, model, cfg)  # type: ignore[arg-type]
+    stage = OutputStage(nominal.clutch, rate_limit=cfg.rate_limit)
+    return SlipController(name=name, core=core, model=model, stage=stage, feedforward=(name == "pi"))  # type: ignore[arg-type]
+
+
+@dataclass(frozen=True)
+class ThesisConfig:
+    """Thesis-form tuning (B = I, C = I).  The thesis gives no pole values; these follow its text:
+    observers faster than the state feedback, a 'fast' observer for D-DOBC (Fig. 4.5), Q/R = 3e4
+    ('slow', Chapter 6) for DA-DOPC."""
+
+    feedback_poles: tuple[float, float, float] = (-20.0, -25.0, -30.0)
+    observer_poles: tuple[float, ...] = (-200.0, -220.0, -240.0, -260.0, -280.0, -300.0)
+    uio_rates: tuple[float, float, float] = (200.0, 200.0, 200.0)
+    svf_pole: float = 300.0
+    estimator: EstimatorKind = "rls"
+    rls_forgetting: float = 0.95
+    lms_mu: float = 0.05
+    dopc_q_over_r: float = 3.0e4
+    dopc_mu: float = 0.05
+    pi_bandwidth: float = 20.0
+    pi_damping: float = 0.9
+
+
+def make_thesis_controller(
+    name: str, tc: TorqueConverterParams | None = None, config: ThesisConfig | None = None
+) -> Core:
+    """Build controller ``name`` on the thesis' own linear model (three inputs, all states measured)."""
+    model = thesis_form(tc)
+    cfg = config or ThesisConfig()
+    eye = np.eye(3)
+    if name == "ddobc":
+        return DDobcCore(model, eye, eye, list(cfg.feedback_poles), list(cfg.observer_poles), "pinv")
+    if name == "idobc":
+        return IDobcCore(
+            model, eye, eye, list(cfg.feedback_poles), list(cfg.uio_rates), cfg.svf_pole, cfg.estimator,
+            cfg.rls_forgetting, cfg.lms_mu, "pinv",
+        )
+    if name == "dopc":
+        return DopcCore(model, eye, cfg.dopc_q_over_r, cfg.dopc_mu)
+    if name == "pi":
+        return PiCore(model, eye, cfg.pi_bandwidth, cfg.pi_damping)
+    raise ConfigError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}")

@@ -1,0 +1,186 @@
+"""Schedulers: the only code that reads the clock.
+
+* :class:`RealtimeScheduler` -- a fixed-period loop on drift-free monotonic deadlines
+  (``due += period``, as python-can's broadcast manager and openpilot's Ratekeeper).  A stall skips the
+  missed ticks instead of bursting to catch up, counts them, and the node gets the real elapsed time.
+* :func:`deliver` / :class:`LockstepScheduler` -- simulated time: one tick per received trigger frame
+  (the TCU ticks on each sensor sample), time = samples x period.  Deterministic, faster than real time.
+
+Nodes have ``on_frame(msg, now)`` and ``tick(now) -> frames``; nothing below reads a clock.
+"""
+
+from __future__ import annotations
+
+import statistics
+import threading
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import can
+
+
+class Node(Protocol):
+    def on_frame(self, msg: can.Message, now: float) -> Any: ...
+
+    def tick(self, now: float) -> list[can.Message]: ...
+
+    def report_bus_error(self, now: float) -> None: ...
+
+    def report_overruns(self, missed: int) -> None: ...
+
+
+@dataclass
+class TickStats:
+    """Compute time per tick (s), kept as a bounded reservoir, plus counts."""
+
+    samples: list[float] = field(default_factory=list)
+    ticks: int = 0
+    missed: int = 0
+    send_failures: int = 0
+    limit: int = 200_000
+
+    def add(self, seconds: float) -> None:
+        self.ticks += 1
+        if len(self.samples) < self.limit:
+            self.samples.append(seconds)
+
+    def median_us(self) -> float:
+        return statistics.median(self.samples) * 1e6 if self.samples else float("nan")
+
+    def p99_us(self) -> float:
+        if not self.samples:
+            return float("nan")
+        s = sorted(self.samples)
+        return s[min(len(s) - 1, int(0.99 * len(s)))] * 1e6
+
+
+def send_all(bus: can.BusABC, node: Node, frames: Iterable[can.Message], now: float,
+             listeners: Iterable[can.Listener] = (), stats: TickStats | None = None) -> None:
+    """Send frames; a failed send is counted and reported to the node (bus error), never raised."""
+    for msg in frames:
+        msg.timestamp = now
+        try:
+            bus.send(msg)
+        except (can.CanError, OSError, ValueError):
+            node.report_bus_error(now)
+            if stats is not None:
+                stats.send_failures += 1
+            continue
+        for listener in listeners:
+            listener.on_message_received(msg)
+
+
+def deliver(bus: can.BusABC, node: Node, now: float, listeners: Iterable[can.Listener] = (),
+            timestamp: float | None = None, until: Callable[[can.Message], bool] | None = None,
+            timeout: float = 0.0) -> int:
+    """Feed every pending frame of ``bus`` to ``node``.  With ``until``, keep waiting (up to ``timeout``
+    s of wall time, blocking in ``recv``) until a frame satisfying it arrived.  Returns frames fed."""
+    n = 0
+    waiting = until is not None
+    deadline = time.monotonic() + timeout
+    while True:
+        wait = max(0.0, deadline - time.monotonic()) if waiting else 0.0
+        try:
+            msg = bus.recv(timeout=wait)
+        except (can.CanError, OSError):
+            node.report_bus_error(now)
+            msg = None
+        if msg is None:
+            if not waiting or time.monotonic() >= deadline:
+                return n
+            continue
+        if timestamp is not None:
+            msg.timestamp = timestamp
+        node.on_frame(msg, now)
+        for listener in listeners:
+            listener.on_message_received(msg)
+        n += 1
+        if waiting and until is not None and until(msg):
+            waiting = False
+
+
+class RealtimeScheduler:
+    """Run ``node`` every ``period`` s against ``bus`` until ``stop`` is set or ``duration`` elapsed."""
+
+    def __init__(self, bus: can.BusABC, node: Node, period: float = 1e-3,
+                 listeners: Iterable[can.Listener] = (), clock: Callable[[], float] = time.monotonic) -> None:
+        self.bus = bus
+        self.node = node
+        self.period = period
+        self.listeners = list(listeners)
+        self.clock = clock
+        self.stop = threading.Event()
+        self.stats = TickStats()
+        self.start_time = 0.0
+
+    def now(self) -> float:
+        return self.clock() - self.start_time
+
+    def run(self, duration: float | None = None) -> TickStats:
+        period = self.period
+        self.start_time = self.clock()
+        due = 0.0
+        while not self.stop.is_set():
+            now = self.now()
+            if duration is not None and now >= duration:
+                break
+            if now < due:
+                # wait for frames until the deadline (recv blocks, so no busy loop)
+                msg = self.bus.recv(timeout=max(0.0, due - now))
+                if msg is not None:
+                    t_rx = self.now()
+                    self.node.on_frame(msg, t_rx)
+                    for listener in self.listeners:
+                        listener.on_message_received(msg)
+                continue
+            late = now - due
+            if late >= period:
+                missed = int(late // period)
+                self.node.report_overruns(missed)
+                self.stats.missed += missed
+                due += missed * period  # skip, do not burst
+            t0 = time.perf_counter()
+            frames = self.node.tick(now)
+            self.stats.add(time.perf_counter() - t0)
+            send_all(self.bus, self.node, frames, now, self.listeners, self.stats)
+            due += period
+        return self.stats
+
+
+class LockstepScheduler:
+    """Tick ``node`` once per received frame with ID ``trigger_id``; time = ticks x period."""
+
+    def __init__(self, bus: can.BusABC, node: Node, trigger_id: int, period: float = 1e-3,
+                 listeners: Iterable[can.Listener] = (), idle_timeout: float = 2.0) -> None:
+        self.bus = bus
+        self.node = node
+        self.trigger_id = trigger_id
+        self.period = period
+        self.listeners = list(listeners)
+        self.idle_timeout = idle_timeout
+        self.stop = threading.Event()
+        self.stats = TickStats()
+        self.sim_time = 0.0
+
+    def run(self, duration: float | None = None, first_timeout: float = 30.0) -> TickStats:
+        k = 0
+        timeout = first_timeout
+        while not self.stop.is_set():
+            now = k * self.period
+            if duration is not None and now >= duration:
+                break
+            got = deliver(self.bus, self.node, now, self.listeners, timestamp=now,
+                          until=lambda m: m.arbitration_id == self.trigger_id and not m.is_error_frame,
+                          timeout=timeout)
+            if got == 0:
+                break  # the peer went quiet: lockstep ends
+            timeout = self.idle_timeout
+            t0 = time.perf_counter()
+            frames = self.node.tick(now)
+            self.stats.add(time.perf_counter() - t0)
+            send_all(self.bus, self.node, frames, now, self.listeners, self.stats)
+            self.sim_time = now
+            k += 1
+        return self.stats

@@ -1,0 +1,308 @@
+"""The TCU core: receive path, plausibility, state machine and transmit schedule around one slip
+controller.  Pure object -- frames and timestamps come in, frames go out; the scheduler owns the clock
+and the bus.
+
+State machine::
+
+    OPEN --(tester enables, inputs valid for recovery_time)--> ENGAGING --(slip < target + margin)--> SLIP
+    SLIP/ENGAGING --(tester disables)--> OPEN (pressure ramps to 0)
+    ENGAGING/SLIP --(sensor invalid | implausible | bus error | controller fault)--> FAIL_SAFE (ramp to 0)
+    FAIL_SAFE --(inputs valid and plausible for recovery_time)--> OPEN --> (re-engage by ramp)
+
+In OPEN the clutch is already released, so a fault there only blocks engagement (start-up, before the
+first valid sensor frames, is not a fail-safe entry).
+
+No state change makes a pressure step: OPEN and FAIL_SAFE ramp down, ENGAGING ramps up from the
+present pressure, and SLIP starts its controller bumplessly from the pressure in force.
+
+Plausibility rules (documented; constants in :class:`TcuConfig`):
+* turbine faster than pump by more than ``max_reverse_slip_rpm`` (drive: the pump drives the turbine);
+* a speed step larger than ``max_accel`` x dt between two samples (a tooth-count glitch): the sample is
+  replaced by the previous one and counted; ``implausible_after`` in a row latch the fault;
+* a speed of 0 while the other shaft turns faster than ``dropout_rpm`` (sensor dropout).
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass, field
+
+import can
+
+from tcu.codec import Classification, Contract, Receiver, Transmitter, ValidityPolicy
+from tcu.controllers.slip import CONTROLLERS, ControllerConfig, SlipController, make_slip_controller
+from tcu.errors import ConfigError
+from tcu.faults import FAILSAFE_CAUSES, Fault
+from tcu.params import NominalModel
+from tcu.units import PA_PER_KPA, RAD_S_PER_RPM, RPM_PER_RAD_S
+
+
+class TccState(enum.IntEnum):
+    """Values of ``TCU_STATUS.TccState`` and ``TCC_COMMAND.TccMode`` (the DBC's VAL_ table)."""
+
+    OPEN = 0
+    ENGAGING = 1
+    SLIP = 2
+    LOCKED = 3
+    FAIL_SAFE = 4
+
+
+@dataclass(frozen=True)
+class TcuConfig:
+    """Everything the TCU core needs, validated once at the entry point.  SI inside."""
+
+    controller: str = "idobc"
+    slip_target: float | None = None
+    """rad/s; when set it overrides the tester's target."""
+    always_enabled: bool = False
+    """Slip control without a tester request (``--no-tester``)."""
+    tick: float = 1e-3
+    engage_rate: float = 5e5
+    """ENGAGING pressure ramp, Pa/s (5 bar/s)."""
+    release_rate: float = 60e5
+    """OPEN / FAIL_SAFE pressure ramp to zero, Pa/s (60 bar/s: 1.7 bar lock pressure gone in 28 ms)."""
+    entry_margin: float = 100.0 * RAD_S_PER_RPM
+    """ENGAGING hands over to SLIP once slip < target + this, rad/s."""
+    entry_pressure_max: float = 4e5
+    """ENGAGING also hands over at this pressure, Pa, whatever the slip."""
+    recovery_time: float = 0.1
+    """Valid, plausible input needed before leaving FAIL_SAFE, s."""
+    max_reverse_slip_rpm: float = 200.0
+    max_accel: float = 5000.0
+    """Largest plausible shaft acceleration, rad/s^2 (firing pulses reach ~500 rad/s^2)."""
+    implausible_after: int = 3
+    dropout_rpm: float = 300.0
+    nominal: NominalModel = field(default_factory=NominalModel)
+    control: ControllerConfig = field(default_factory=ControllerConfig)
+    policy: ValidityPolicy = field(default_factory=ValidityPolicy)
+
+    def __post_init__(self) -> None:
+        if self.controller not in CONTROLLERS:
+            raise ConfigError(f"unknown controller {self.controller!r}; choose one of {', '.join(CONTROLLERS)}")
+        for name in ("tick", "engage_rate", "release_rate", "entry_margin", "entry_pressure_max",
+                     "recovery_time", "max_reverse_slip_rpm", "max_accel", "dropout_rpm"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ConfigError(f"TCU config: {name} must be a finite positive number, got {v!r}")
+        if self.slip_target is not None and not (math.isfinite(self.slip_target) and 0 < self.slip_target
+                                                 <= 500 * RAD_S_PER_RPM):
+            raise ConfigError(f"slip target must be in (0, 500] RPM, got {self.slip_target * RPM_PER_RAD_S!r}")
+
+
+@dataclass
+class TcuCounters:
+    ticks: int = 0
+    overruns: int = 0
+    failsafe_entries: int = 0
+    implausible_samples: int = 0
+    foreign_commands: int = 0
+    tx_failures: int = 0
+
+
+class TcuCore:
+    """One TCU.  ``on_frame(msg, now)`` for every received frame, ``tick(now)`` once per control period;
+    ``tick`` returns the frames to send.  Never raises on received data."""
+
+    def __init__(self, config: TcuConfig, contract: Contract) -> None:
+        self.config = config
+        self.contract = contract
+        self.rx = Receiver(contract, "TCU", config.policy)
+        self.tx = Transmitter(contract, ("TCC_COMMAND", "TCU_STATUS", "TCU_DIAG"))
+        self.controller: SlipController = make_slip_controller(config.controller, config.nominal, config.control)
+        self._speed = self.rx.state("SPEED_SENSORS")
+        self._torque = self.rx.state("ENGINE_TORQUE")
+        self._tester = self.rx.state("TESTER_REQUEST")
+        spec = contract.spec
+        self._status_every = max(1, round(spec("TCU_STATUS").cycle_time / config.tick))
+        self._diag_every = max(1, round(spec("TCU_DIAG").cycle_time / config.tick))
+        self._command_every = max(1, round(spec("TCC_COMMAND").cycle_time / config.tick))
+        self.reset()
+
+    def reset(self) -> None:
+        self.rx.reset()
+        self.tx.reset()
+        self.state = TccState.OPEN
+        self.counters = TcuCounters()
+        self.faults = Fault.NONE
+        self.pressure = 0.0
+        self.last_time: float | None = None
+        self._healthy_since: float | None = None
+        self._last_speeds: tuple[float, float] | None = None
+        self._implausible_run = 0
+        self._bus_error_until = -math.inf
+        self.omega_p = 0.0
+        self.omega_t = 0.0
+        self.slip_target = self.config.slip_target or 0.0
+        self.controller.stage.reset(0.0)
+        self.bus_error_hold = 0.05
+
+    # -- receive ---------------------------------------------------------------------------------------
+    def on_frame(self, msg: can.Message, now: float) -> Classification:
+        c = self.rx.receive(msg, now)
+        if c == Classification.FOREIGN_TX:
+            self.counters.foreign_commands += 1
+            self.faults |= Fault.FOREIGN_COMMAND
+        elif c == Classification.ERROR_FRAME:
+            self._bus_error_until = now + self.bus_error_hold
+        return c
+
+    def report_bus_error(self, now: float) -> None:
+        """The scheduler reports a send failure or bus-off indication."""
+        self._bus_error_until = now + self.bus_error_hold
+
+    def report_overruns(self, missed: int) -> None:
+        self.counters.overruns += missed
+
+    # -- helpers ---------------------------------------------------------------------------------------
+    def _read_speeds(self, dt: float) -> bool:
+        """Update ``omega_p/omega_t`` from a fresh speed frame; return plausibility of the sample."""
+        st = self._speed
+        if not st.fresh:
+            return self._implausible_run < self.config.implausible_after
+        st.fresh = False
+        v = st.values
+        wp = v["PumpSpeed"] * RAD_S_PER_RPM
+        wt = v["TurbineSpeed"] * RAD_S_PER_RPM
+        cfg = self.config
+        ok = True
+        if v.get("PumpSpeedValid", 1) < 0.5 or v.get("TurbineSpeedValid", 1) < 0.5:
+            ok = False
+        if (wt - wp) * RPM_PER_RAD_S > cfg.max_reverse_slip_rpm:
+            ok = False
+        dropout = cfg.dropout_rpm * RAD_S_PER_RPM
+        if (wp <= 0.0 and wt > dropout) or (wt <= 0.0 and wp > dropout):
+            ok = False
+        if self._last_speeds is not None and dt > 0:
+            limit = cfg.max_accel * max(dt, cfg.tick)
+            lp, lt = self._last_speeds
+            if abs(wp - lp) > limit or abs(wt - lt) > limit:
+                ok = False
+        if ok:
+            self._implausible_run = 0
+            self.omega_p, self.omega_t = wp, wt
+            self._last_speeds = (wp, wt)
+        else:
+            self._implausible_run += 1
+            self.counters.implausible_samples += 1
+            if self._implausible_run >= cfg.implausible_after:
+                self._last_speeds = (wp, wt)  # re-anchor so a genuine level change can recover
+        return self._implausible_run < cfg.implausible_after
+
+    def _engine_torque(self) -> float:
+        st = self._torque
+        if st.valid and st.values.get("EngineTorqueValid", 0) > 0.5:
+            return float(st.values["EngineTorque"])
+        return math.nan
+
+    def _tester_request(self) -> tuple[bool, float]:
+        cfg = self.config
+        st = self._tester
+        if cfg.always_enabled:
+            return True, cfg.slip_target or 50.0 * RAD_S_PER_RPM
+        if not st.valid:
+            return False, self.slip_target
+        enabled = st.values.get("SlipControlEnable", 0) > 0.5
+        target = cfg.slip_target if cfg.slip_target is not None else st.values["SlipTargetRequest"] * RAD_S_PER_RPM
+        return enabled, target
+
+    # -- tick ------------------------------------------------------------------------------------------
+    def tick(self, now: float) -> list[can.Message]:
+        """One control period at time ``now`` (s).  Returns frames to send."""
+        cfg = self.config
+        dt = cfg.tick if self.last_time is None else now - self.last_time
+        if dt <= 0:
+            dt = cfg.tick
+        self.last_time = now
+        self.counters.ticks += 1
+        self.rx.update(now)
+        plausible = self._read_speeds(dt)
+        faults = self.faults & Fault.FOREIGN_COMMAND
+        if not self._speed.valid:
+            faults |= Fault.SENSOR_INVALID
+        if not plausible:
+            faults |= Fault.IMPLAUSIBLE_SENSOR
+        if now < self._bus_error_until:
+            faults |= Fault.BUS_ERROR
+        engine_torque = self._engine_torque()
+        if not math.isfinite(engine_torque):
+            faults |= Fault.ENGINE_TORQUE_INVALID
+        enabled, target = self._tester_request()
+        if not self._tester.valid and not cfg.always_enabled:
+            faults |= Fault.TESTER_TIMEOUT
+        self.slip_target = target
+        stage = self.controller.stage
+        slip = self.omega_p - self.omega_t
+        failsafe_cause = bool(faults & FAILSAFE_CAUSES)
+
+        if failsafe_cause:
+            self._healthy_since = None
+        elif self._healthy_since is None:
+            self._healthy_since = now
+        healthy = self._healthy_since is not None and now - self._healthy_since >= cfg.recovery_time - 1e-9
+        if failsafe_cause and self.state not in (TccState.FAIL_SAFE, TccState.OPEN):
+            self.state = TccState.FAIL_SAFE
+            self.counters.failsafe_entries += 1
+        if self.state == TccState.FAIL_SAFE:
+            out = stage.ramp_to(0.0, cfg.release_rate, dt)
+            if healthy:
+                self.state = TccState.OPEN
+        elif self.state == TccState.OPEN and not (enabled and healthy):
+            out = stage.ramp_to(0.0, cfg.release_rate, dt)
+        elif not enabled:
+            self.state = TccState.OPEN
+            out = stage.ramp_to(0.0, cfg.release_rate, dt)
+        elif self.state == TccState.OPEN:  # enabled and healthy
+            self.state = TccState.ENGAGING
+            out = stage.ramp_to(max(stage.pressure, stage.p_stroke), cfg.release_rate, dt)
+        elif self.state == TccState.ENGAGING:
+            out = stage.ramp_to(cfg.entry_pressure_max, cfg.engage_rate, dt, floor=stage.p_stroke)
+            if slip < target + cfg.entry_margin or stage.pressure >= cfg.entry_pressure_max - 1.0:
+                self.state = TccState.SLIP
+                self.controller.reset(self.omega_p, self.omega_t, stage.pressure, engine_torque)
+        else:  # SLIP
+            rec = self.controller.step(self.omega_p, self.omega_t, target, engine_torque, dt)
+            faults |= rec.faults
+            if rec.faults & Fault.CONTROLLER_NONFINITE:
+                self.state = TccState.FAIL_SAFE
+                self.counters.failsafe_entries += 1
+            out = None
+        self.pressure = stage.pressure if out is None else out.pressure
+        self.faults = faults
+        return self._frames(now, slip)
+
+    def _frames(self, now: float, slip: float) -> list[can.Message]:
+        k = self.counters.ticks - 1
+        frames = []
+        if k % self._command_every == 0:
+            frames.append(self.tx.frame("TCC_COMMAND", {
+                "TccMode": float(self.state), "ClutchPressureCmd": self.pressure / PA_PER_KPA,
+            }, now))
+        if k % self._status_every == 0:
+            frames.append(self.status_frame(now, slip))
+        if k % self._diag_every == 0:
+            c = self.counters
+            frames.append(self.tx.frame("TCU_DIAG", {
+                "OverrunCount": min(c.overruns, 65535), "RejectedFrames": min(self.rx.rejected_total, 65535),
+                "FailSafeEntries": min(c.failsafe_entries, 255), "ForeignCommandFrames": min(c.foreign_commands, 255),
+            }, now))
+        return frames
+
+    def status_frame(self, now: float, slip: float | None = None) -> can.Message:
+        slip = self.omega_p - self.omega_t if slip is None else slip
+        return self.tx.frame("TCU_STATUS", {
+            "TccState": float(self.state), "ActiveController": float(self.controller.code),
+            "FaultFlags": float(int(self.faults) & 0xFF), "SlipTarget": self.slip_target * RPM_PER_RAD_S,
+            "MeasuredSlip": slip * RPM_PER_RAD_S,
+            "EstDisturbance": self.controller.record.disturbance if self.state == TccState.SLIP else 0.0,
+        }, now)
+
+    def shutdown_frames(self, now: float) -> list[can.Message]:
+        """Frames for an orderly stop: pressure 0 in OPEN mode and a final status frame."""
+        self.state = TccState.OPEN
+        self.pressure = 0.0
+        self.controller.stage.reset(0.0)
+        return [
+            self.tx.frame("TCC_COMMAND", {"TccMode": float(TccState.OPEN), "ClutchPressureCmd": 0.0}, now),
+            self.status_frame(now),
+        ]
