@@ -109,7 +109,12 @@ class Plant:
         self.config = config
         m = config.model
         self.j_pump = m.pump_side_inertia
-        self.j_turbine = m.turbine_side_inertia
+        dl = m.driveline
+        self.j_turbine = m.converter.i_turbine + dl.i_gearbox  # turbine shaft, up to the half-shafts
+        self.j_vehicle = dl.reflected_vehicle_inertia
+        self.k_shaft = dl.shaft_stiffness
+        j_red = self.j_turbine * self.j_vehicle / (self.j_turbine + self.j_vehicle)
+        self.c_shaft = 2.0 * dl.shaft_damping_ratio * math.sqrt(self.k_shaft * j_red)
         self.converter = TorqueConverter(m.converter, m.clutch, self.j_pump, self.j_turbine)
         self.engine = Engine(config.engine, config.seed)
         self.hydraulics = Hydraulics(config.hydraulics, config.tick)
@@ -133,6 +138,8 @@ class Plant:
     def reset(self) -> None:
         op = self._op
         self.state = ConverterState(op.omega_p, op.omega_t, op.omega_s, op.q)
+        self.twist = op.turbine_torque / self.k_shaft  # shaft wind-up carrying the road load, rad
+        self.omega_v = op.omega_t  # vehicle speed as turbine-equivalent speed, rad/s
         self.time = 0.0
         self.theta_p = 0.0
         self.theta_t = 0.0
@@ -161,9 +168,10 @@ class Plant:
     def driver_torque(self, dt: float) -> float:
         """Slow speed-holding driver: PI on turbine speed with the configured time constant."""
         tau = self.config.driver_time_constant
-        err = self.speed_target - self.state.omega_t
-        kp = self.j_turbine / tau * 2.0
-        ki = self.j_turbine / tau**2
+        err = self.speed_target - self.omega_v
+        j = self.j_vehicle + self.j_turbine
+        kp = j / tau * 2.0
+        ki = j / tau**2
         self._driver_integral += ki * err * dt
         return self._driver_integral + kp * err
 
@@ -181,22 +189,60 @@ class Plant:
         h = dt / n
         st = self.state
         road = self.config.model.driveline.road_load_torque
+        grade = self.grade
+        k_s, c_s = self.k_shaft, self.c_shaft
+        inv_jv = 1.0 / self.j_vehicle
+        t_dp = self.j_pump * d[0]
+        t_dt = self.j_turbine * d[1] + self.j_vehicle * d[1]
+        t_ds = self.config.model.converter.i_stator * d[2]
+        deriv = tc.derivatives
+
+        def f(x: tuple[float, float, float, float, float, float], t_engine: float
+              ) -> tuple[float, float, float, float, float, float]:
+            wp, wt, ws, q, phi, wv = x
+            shaft = k_s * phi + c_s * (wt - wv)
+            dwp, dwt, dws, dq = deriv((wp, wt, ws, q), t_engine + t_dp, shaft, pressure, t_ds)
+            dwv = (shaft - road(wv, grade) - t_dt) * inv_jv
+            return (dwp, dwt, dws, dq, wt - wv, dwv)
+
+        torque = self.engine.torque
         t_engine = 0.0
+        x = (st.omega_p, st.omega_t, st.omega_s, st.q, self.twist, self.omega_v)
         for _ in range(n):
-            wp0, wt0 = st.omega_p, st.omega_t
-            t_engine = self.engine.torque(self.theta_p, mean)
-            t_load = road(wt0, self.grade)
-            tc.step(
-                st, h, t_engine + self.j_pump * d[0], t_load - self.j_turbine * d[1], pressure, n=1,
-                t_stator=self.config.model.converter.i_stator * d[2],
+            wp0, wt0 = x[0], x[1]
+            # crank torque at the RK4 stage angles: the 40-50 Hz firing pulse is resolved within the step
+            th = self.theta_p
+            te0 = torque(th, mean)
+            te_half = torque(th + 0.5 * h * wp0, mean)
+            t_engine = torque(th + h * wp0, mean)
+            hh = 0.5 * h
+            k1 = f(x, te0)
+            k2 = f((x[0] + hh * k1[0], x[1] + hh * k1[1], x[2] + hh * k1[2], x[3] + hh * k1[3],
+                    x[4] + hh * k1[4], x[5] + hh * k1[5]), te_half)
+            k3 = f((x[0] + hh * k2[0], x[1] + hh * k2[1], x[2] + hh * k2[2], x[3] + hh * k2[3],
+                    x[4] + hh * k2[4], x[5] + hh * k2[5]), te_half)
+            k4 = f((x[0] + h * k3[0], x[1] + h * k3[1], x[2] + h * k3[2], x[3] + h * k3[3],
+                    x[4] + h * k3[4], x[5] + h * k3[5]), t_engine)
+            h6 = h / 6.0
+            ws_new = x[2] + h6 * (k1[2] + 2.0 * k2[2] + 2.0 * k3[2] + k4[2])
+            x = (
+                x[0] + h6 * (k1[0] + 2.0 * k2[0] + 2.0 * k3[0] + k4[0]),
+                x[1] + h6 * (k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1]),
+                ws_new if ws_new > 0.0 else 0.0,  # one-way clutch
+                x[3] + h6 * (k1[3] + 2.0 * k2[3] + 2.0 * k3[3] + k4[3]),
+                x[4] + h6 * (k1[4] + 2.0 * k2[4] + 2.0 * k3[4] + k4[4]),
+                x[5] + h6 * (k1[5] + 2.0 * k2[5] + 2.0 * k3[5] + k4[5]),
             )
             t0 = self.time
             self.time = t0 + h
             th_p0, th_t0 = self.theta_p, self.theta_t
-            self.theta_p += 0.5 * h * (wp0 + st.omega_p)
-            self.theta_t += 0.5 * h * (wt0 + st.omega_t)
-            self.pump_sensor.advance(t0, th_p0, wp0, self.time, self.theta_p, st.omega_p)
-            self.turbine_sensor.advance(t0, th_t0, wt0, self.time, self.theta_t, st.omega_t)
+            self.theta_p += 0.5 * h * (wp0 + x[0])
+            self.theta_t += 0.5 * h * (wt0 + x[1])
+            self.pump_sensor.advance(t0, th_p0, wp0, self.time, self.theta_p, x[0])
+            self.turbine_sensor.advance(t0, th_t0, wt0, self.time, self.theta_t, x[1])
+        st.omega_p, st.omega_t, st.omega_s, st.q, self.twist, self.omega_v = x
+        self._shaft_torque = k_s * self.twist + c_s * (st.omega_t - self.omega_v)
+        tc.derivatives((st.omega_p, st.omega_t, st.omega_s, st.q), t_engine + t_dp, self._shaft_torque, pressure, t_ds)
         out = tc.last
         tr = self.truth
         tr.time = self.time
@@ -215,10 +261,9 @@ class Plant:
         """True slip acceleration minus the nominal linear prediction, as clutch-torque equivalent (N·m)."""
         st = self.state
         x = (st.omega_p, st.omega_t, st.omega_s, st.q)
-        road = self.config.model.driveline.road_load_torque(st.omega_t, self.grade)
         c = self.config.model.converter
         dx = self.converter.derivatives(
-            x, t_engine + self.j_pump * d[0], road - self.j_turbine * d[1], pressure, t_stator=c.i_stator * d[2]
+            x, t_engine + self.j_pump * d[0], self._shaft_torque, pressure, t_stator=c.i_stator * d[2]
         )
         slip_acc = dx[0] - dx[1]
         A, e = self._nom_A, self._nom_e

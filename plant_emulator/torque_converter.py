@@ -32,11 +32,11 @@ Resolutions of the seed (each decided, see design notes §2)
 
   ``C_f`` of Table 2.1 is the friction coefficient ``f``.
 
-Integration: classical RK4 at ``h = 0.5 ms`` (two steps per 1 ms control tick), subdivided when the
-clutch's slip stiffness ``k = mu n r F / alpha (1/J_p + 1/J_t)`` would exceed ``h k <= 1.5`` (RK4's real-
-axis stability limit is 2.78).  The flow mode has a time constant of ~8 ms at stall and the 50 Hz firing
-pulse is resolved with 40 points per period, so 0.5 ms is accurate as well as stable; the tests compare
-against a 0.05 ms reference.
+Integration: classical RK4 at ``h = 1 ms`` (one step per control tick), subdivided when the clutch's
+slip stiffness ``k = mu n r F / alpha (1/J_p + 1/J_t)`` would exceed ``h k <= 1.5`` (RK4's real-axis
+stability limit is 2.78).  The flow mode has a time constant of ~8 ms at stall, the driveline mode is
+near 18 Hz, and the plant evaluates the 40-50 Hz firing pulse at every RK4 stage angle, so 1 ms is
+accurate as well as stable; a test compares it with a 0.05 ms reference.
 """
 
 from __future__ import annotations
@@ -80,7 +80,7 @@ class TorqueConverter:
     """The nonlinear converter + lock-up clutch on a pump shaft of inertia ``j_pump`` and a turbine shaft
     of inertia ``j_turbine`` (kg m^2).  Pure object: :meth:`step` integrates with the dt given."""
 
-    max_substep = 0.5e-3
+    max_substep = 1.0e-3
 
     def __init__(
         self,
@@ -180,7 +180,7 @@ class TorqueConverter:
         return dwp, dwt, dws, dq
 
     def substeps(self, pressure: float, dt: float) -> int:
-        """Number of RK4 substeps for ``dt`` so that ``h <= 0.5 ms`` and ``h k_clutch <= 1.5``."""
+        """Number of RK4 substeps for ``dt`` so that ``h <= max_substep`` and ``h k_clutch <= 1.5``."""
         c = self.clutch
         force = max(c.piston_area * pressure - c.spring_force, 0.0)
         stiffness = c.torque_per_newton * force / c.alpha * (1.0 / self.j_pump + 1.0 / self.j_turbine)

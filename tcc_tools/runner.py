@@ -66,6 +66,14 @@ class RunResult:
     emulator: EmulatorCore | None = field(repr=False, default=None)
 
 
+class _Feed(can.Listener):
+    def __init__(self, recorder: Recorder) -> None:
+        self.recorder = recorder
+
+    def on_message_received(self, msg: can.Message) -> None:
+        self.recorder.feed(msg)
+
+
 def build_nodes(spec: RunSpec, contract: Contract) -> tuple[TcuCore, EmulatorCore]:
     scenario = load_scenario(spec.scenario, spec.duration)
     tcu = TcuCore(TcuConfig(controller=spec.controller,
@@ -93,10 +101,13 @@ def run_closed_loop(
 
         emulator_hook, tcu_hook = fault_hooks(spec.faults, spec.seed, contract)
     channel = f"tcc-run-{os.getpid()}-{next(_run_ids)}"
-    buses = [can.Bus(interface="virtual", channel=channel, preserve_timestamps=True) for _ in range(3)]
-    tcu_bus, emu_bus, mon_bus = buses
+    buses = [can.Bus(interface="virtual", channel=channel, preserve_timestamps=True) for _ in range(2)]
+    tcu_bus, emu_bus = buses
     recorder = Recorder(contract)
     writer = open_logger(trace) if trace is not None else None
+    # every frame that reaches the bus passes through send_all's listeners: record it there (a third
+    # virtual-bus participant would only add one deep copy per frame)
+    listeners: list[can.Listener] = [_Feed(recorder)] + ([writer] if writer is not None else [])
     stats = TickStats()
     period = emu.config.tick
     n_ticks = round(emu.config.scenario.duration / period)
@@ -108,24 +119,16 @@ def run_closed_loop(
             frames = emu.tick(now)
             if emulator_hook is not None:
                 frames = emulator_hook(frames, now)
-            send_all(emu_bus, emu, frames, now)
+            send_all(emu_bus, emu, frames, now, listeners)
             deliver(tcu_bus, tcu, now, timestamp=now)
             t0 = time.perf_counter()
             out = tcu.tick(now)
             stats.add(time.perf_counter() - t0)
             if tcu_hook is not None:
                 out = tcu_hook(out, now)
-            send_all(tcu_bus, tcu, out, now)
-            while (msg := mon_bus.recv(timeout=0.0)) is not None:
-                recorder.feed(msg)
-                if writer is not None:
-                    writer.on_message_received(msg)
+            send_all(tcu_bus, tcu, out, now, listeners)
         final = tcu.shutdown_frames(n_ticks * period)
-        send_all(tcu_bus, tcu, final, n_ticks * period)
-        while (msg := mon_bus.recv(timeout=0.0)) is not None:
-            recorder.feed(msg)
-            if writer is not None:
-                writer.on_message_received(msg)
+        send_all(tcu_bus, tcu, final, n_ticks * period, listeners)
     finally:
         wall = time.perf_counter() - wall0
         for bus in buses:

@@ -195,6 +195,10 @@ class Transmitter:
     def __init__(self, contract: Contract, names: Iterable[str]) -> None:
         self.contract = contract
         self.specs = {n: contract.spec(n) for n in names}
+        self._signals = {
+            n: tuple((sig, lo, hi, spec.start_values[sig]) for sig, (lo, hi) in spec.ranges.items())
+            for n, spec in self.specs.items()
+        }
         self._counters = dict.fromkeys(self.specs, COUNTER_MODULO - 1)  # first frame carries 0
         self.clamped = 0
         self.encode_errors = 0
@@ -207,13 +211,11 @@ class Transmitter:
         """Encode ``values`` (physical units) of message ``name``; counter and CRC filled in."""
         spec = self.specs[name]
         data: dict[str, float] = {}
-        for sig, (lo, hi) in spec.ranges.items():
-            v = values.get(sig, spec.start_values[sig])
-            if not math.isfinite(v):
-                v = spec.start_values[sig]
-                self.clamped += 1
-            elif v < lo or v > hi:
-                v = min(max(v, lo), hi)
+        get = values.get
+        for sig, lo, hi, start in self._signals[name]:
+            v = get(sig, start)
+            if not lo <= v <= hi:  # also catches NaN
+                v = start if v != v or v in (math.inf, -math.inf) else (lo if v < lo else hi)
                 self.clamped += 1
             data[sig] = v
         if spec.e2e:

@@ -141,6 +141,11 @@ class DrivelineParams(_Validated):
     air_density: float = _param(1.2, "kg/m^3", "ISA sea level")
     gravity: float = _param(9.81, "m/s^2", "standard")
     driveline_efficiency: float = _param(0.95, "-", "gearbox + final drive")
+    i_gearbox: float = _param(0.05, "kg m^2", "gearbox input side (clutch drums, shafts), typical")
+    shaft_stiffness: float = _param(
+        940.0, "N m/rad", "half-shafts ~15 kN m/rad at the wheels, reflected by 1/i^2 (plant only)"
+    )
+    shaft_damping_ratio: float = _param(0.1, "-", "driveline torsional damping ratio (plant only)")
 
     @property
     def overall_ratio(self) -> float:
@@ -179,5 +184,5 @@ class NominalModel(_Validated):
 
     @property
     def turbine_side_inertia(self) -> float:
-        """Turbine + reflected vehicle inertia, kg m^2."""
-        return self.converter.i_turbine + self.driveline.reflected_vehicle_inertia
+        """Turbine + gearbox + reflected vehicle inertia (rigid driveline), kg m^2."""
+        return self.converter.i_turbine + self.driveline.i_gearbox + self.driveline.reflected_vehicle_inertia

@@ -141,7 +141,7 @@ class IDobcCore:
         uio_rates: list[float],
         svf_pole: float,
         estimator: EstimatorKind = "rls",
-        rls_forgetting: float = 0.995,
+        rls_forgetting: float = 0.95,
         lms_mu: float = 0.05,
         cancellation: Cancellation = "steady",
     ) -> None:

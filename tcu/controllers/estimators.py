@@ -51,7 +51,7 @@ class ScalarRls:
 
     __slots__ = ("lam", "p", "p0", "theta", "theta0")
 
-    def __init__(self, sigma: float = 1e4, lam: float = 0.995, theta0: float = 0.0) -> None:
+    def __init__(self, sigma: float = 1e9, lam: float = 0.95, theta0: float = 0.0) -> None:
         self.p0 = sigma
         self.lam = lam
         self.theta0 = theta0

@@ -52,11 +52,13 @@ class ControllerConfig:
     """D-DOBC augmented observer poles, rad/s (5 = 3 states + 2 disturbances)."""
     uio_rates: tuple[float, ...] = (100.0, 100.0)
     """I-DOBC UIO error rates of the measured directions, 1/s."""
-    svf_pole: float = 30.0
-    """I-DOBC state-variable filter pole p, rad/s (about 5 Hz, below the firing frequency)."""
+    svf_pole: float = 50.0
+    """I-DOBC state-variable filter pole p, rad/s: the D-DOBC observer's bandwidth (40-60 rad/s), so the
+    two disturbance estimates are compared like for like; 8 Hz, well below the firing frequency."""
     estimator: EstimatorKind = "rls"
-    rls_forgetting: float = 0.99
-    lms_mu: float = 0.01
+    rls_forgetting: float = 0.95
+    """Per 1 ms; the RLS's steady gain 1 - lambda = 0.05 per ms is again a ~50 rad/s bandwidth."""
+    lms_mu: float = 0.05
     cancellation: Cancellation = "steady"
     """``steady``: the gain that cancels the disturbance's effect on slip; ``pinv``: the thesis' B^+."""
     dopc_q_over_r: float = 3.0e4
@@ -242,15 +244,17 @@ def make_slip_controller(
 class ThesisConfig:
     """Thesis-form tuning (B = I, C = I).  The thesis gives no pole values; these follow its text:
     observers faster than the state feedback, a 'fast' observer for D-DOBC (Fig. 4.5), Q/R = 3e4
-    ('slow', Chapter 6) for DA-DOPC."""
+    ('slow', Chapter 6) for DA-DOPC, and I-DOBC estimates above the disturbance's 20 Hz corner (its
+    Figs 5.8-5.11 track the disturbance closely): SVF pole 1000 rad/s, RLS lambda 0.8 / LMS mu 0.2 per
+    ms (~220 rad/s).  The thesis form measures all states noise-free, so nothing limits these."""
 
     feedback_poles: tuple[float, float, float] = (-20.0, -25.0, -30.0)
     observer_poles: tuple[float, ...] = (-200.0, -220.0, -240.0, -260.0, -280.0, -300.0)
     uio_rates: tuple[float, float, float] = (200.0, 200.0, 200.0)
-    svf_pole: float = 300.0
+    svf_pole: float = 1000.0
     estimator: EstimatorKind = "rls"
-    rls_forgetting: float = 0.95
-    lms_mu: float = 0.05
+    rls_forgetting: float = 0.8
+    lms_mu: float = 0.2
     dopc_q_over_r: float = 3.0e4
     dopc_mu: float = 0.05
     pi_bandwidth: float = 20.0

@@ -1,0 +1,63 @@
+import math
+
+import numpy as np
+import pytest
+
+from plant_emulator.plant import Plant, PlantConfig
+from plant_emulator.torque_converter import steady_point
+from tcu.params import TorqueConverterParams
+
+RPM = 2 * math.pi / 60
+TC = TorqueConverterParams()
+
+
+def test_measured_design_figures_are_reproduced():
+    stall = steady_point(TC, 1600 * RPM, 0.0)
+    assert stall.torque_ratio == pytest.approx(2.45, abs=0.02)
+    assert 1600 / math.sqrt(stall.pump_torque) == pytest.approx(162, abs=2)  # K factor
+    assert stall.q == pytest.approx(0.086, abs=0.002)
+    slipping = steady_point(TC, 1600 * RPM, 0.975 * 1600 * RPM)
+    assert 0.009 < slipping.q < 0.013 and 12 < slipping.pump_torque < 16
+
+
+@pytest.mark.parametrize("sr", np.linspace(0.0, 0.99, 23))
+def test_physical_sanity_over_the_speed_ratio(sr):
+    p = steady_point(TC, 1500 * RPM, sr * 1500 * RPM)
+    assert p.omega_s >= 0.0
+    if p.stator_held:
+        assert p.torque_ratio >= 1.0 - 1e-9
+    else:
+        assert p.torque_ratio == pytest.approx(1.0, abs=1e-6)  # freewheeling stator: no reaction
+    losses = p.pump_torque * p.omega_p - p.turbine_torque * p.omega_t
+    assert losses >= -1e-9
+    assert p.stator_held == (sr < 0.87)  # coupling point between 0.8 and 0.9
+
+
+@pytest.mark.parametrize("sr", [0.0, 0.5, 0.95])
+def test_pump_torque_scales_with_speed_squared(sr):
+    a = steady_point(TC, 1000 * RPM, sr * 1000 * RPM)
+    b = steady_point(TC, 2000 * RPM, sr * 2000 * RPM)
+    assert b.pump_torque / a.pump_torque == pytest.approx(4.0, rel=1e-6)
+
+
+def test_one_ms_rk4_matches_a_fine_reference():
+    coarse = Plant(PlantConfig(seed=3))
+    fine = Plant(PlantConfig(seed=3))
+    fine.converter.max_substep = 0.05e-3
+    for k in range(1500):
+        p = 0.0 if k < 300 else 1.4e5
+        coarse.step(1e-3, p)
+        fine.step(1e-3, p)
+    slip_c = coarse.state.omega_p - coarse.state.omega_t
+    slip_f = fine.state.omega_p - fine.state.omega_t
+    assert abs(slip_c - slip_f) / RPM < 0.2
+    assert abs(coarse.state.q - fine.state.q) < 1e-4
+
+
+def test_stator_never_negative_in_a_dynamic_run():
+    plant = Plant(PlantConfig(level_pct=50, seed=1))
+    lows = []
+    for k in range(3000):
+        plant.step(1e-3, 0.0 if k < 1000 else 1.5e5)
+        lows.append(plant.state.omega_s)
+    assert min(lows) >= 0.0
