@@ -18,7 +18,7 @@ import can
 
 from plant_emulator.scenario import BUILTIN, load_scenario
 from plant_emulator.service import EmulatorConfig, EmulatorCore
-from tcu.bus import open_bus, open_logger
+from tcu.bus import check_log_path, open_bus, open_logger
 from tcu.cli import add_bus_options, add_run_options, run_node
 from tcu.codec import Contract
 from tcu.errors import ConfigError, TccError
@@ -32,28 +32,50 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", default="thesis", help=f"built-in ({', '.join(BUILTIN)}) or a JSON file")
     p.add_argument("--level", type=float, default=0.0, metavar="PCT", help="thesis disturbance level, %% of state RPM")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--mismatch", type=float, default=0.0, metavar="PCT",
-                   help="perturb the plant parameters by up to +-PCT %% from the TCU's nominal model (seeded)")
-    p.add_argument("--torque-signal-error", type=float, default=0.0, metavar="PCT",
-                   help="bias of the engine torque the ECM broadcasts, %%")
+    p.add_argument(
+        "--mismatch",
+        type=float,
+        default=0.0,
+        metavar="PCT",
+        help="perturb the plant parameters by up to +-PCT %% from the TCU's nominal model (seeded)",
+    )
+    p.add_argument(
+        "--torque-signal-error",
+        type=float,
+        default=0.0,
+        metavar="PCT",
+        help="bias of the engine torque the ECM broadcasts, %%",
+    )
     p.add_argument("--no-tester", action="store_true", help="do not play the tester (no slip requests)")
     p.add_argument("--no-truth", action="store_true", help="do not send the debug truth frames")
-    p.add_argument("--lockstep-timeout", type=float, default=2.0,
-                   help="lockstep: seconds to wait for the TCU's command before giving up waiting")
+    p.add_argument(
+        "--lockstep-timeout",
+        type=float,
+        default=2.0,
+        help="lockstep: seconds to wait for the TCU's command before giving up waiting",
+    )
     add_run_options(p)
     return p
 
 
-def run_lockstep(bus: can.BusABC, emu: EmulatorCore, contract: Contract, timeout: float,
-                 listeners: list[can.Listener], first_timeout: float = 30.0) -> tuple[int, int]:
+def run_lockstep(
+    bus: can.BusABC,
+    emu: EmulatorCore,
+    contract: Contract,
+    timeout: float,
+    listeners: list[can.Listener],
+    first_timeout: float = 30.0,
+) -> tuple[int, int]:
     """Master of a two-process lockstep: tick, send, wait for the TCU's command, repeat."""
     tcu_ids = contract.tx_ids("TCU")
     cmd_id = contract.spec("TCC_COMMAND").frame_id
-    got = deliver(bus, emu, 0.0, listeners, timestamp=0.0, until=lambda m: m.arbitration_id in tcu_ids,
-                  timeout=first_timeout)
+    got = deliver(
+        bus, emu, 0.0, listeners, timestamp=0.0, until=lambda m: m.arbitration_id in tcu_ids, timeout=first_timeout
+    )
     if got == 0:
-        raise ConfigError(f"lockstep: no TCU frame within {first_timeout:.0f} s -- start `tcu --mode lockstep` "
-                          "on the same bus")
+        raise ConfigError(
+            f"lockstep: no TCU frame within {first_timeout:.0f} s -- start `tcu --mode lockstep` on the same bus"
+        )
     period = emu.config.tick
     waiting = True
     late = 0
@@ -63,8 +85,12 @@ def run_lockstep(bus: can.BusABC, emu: EmulatorCore, contract: Contract, timeout
         frames = emu.tick(now)
         send_all(bus, emu, frames, now, listeners)
         if waiting:
-            if deliver(bus, emu, now, listeners, timestamp=now, until=lambda m: m.arbitration_id == cmd_id,
-                       timeout=timeout) == 0:
+            if (
+                deliver(
+                    bus, emu, now, listeners, timestamp=now, until=lambda m: m.arbitration_id == cmd_id, timeout=timeout
+                )
+                == 0
+            ):
                 waiting = False  # the TCU went quiet: play out the scenario without it
                 late += 1
         else:
@@ -89,11 +115,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         contract = Contract(args.dbc)
         scenario = load_scenario(args.scenario, args.duration)
         config = EmulatorConfig(
-            scenario=scenario, level_pct=args.level, seed=args.seed, mismatch_pct=args.mismatch,
-            torque_signal_error_pct=args.torque_signal_error, play_tester=not args.no_tester,
+            scenario=scenario,
+            level_pct=args.level,
+            seed=args.seed,
+            mismatch_pct=args.mismatch,
+            torque_signal_error_pct=args.torque_signal_error,
+            play_tester=not args.no_tester,
             send_truth=not args.no_truth,
         )
         emu = EmulatorCore(config, contract)
+        if args.log:
+            check_log_path(args.log)
         bus = open_bus(args.interface, args.channel, args.bitrate)
         if args.mode == "lockstep":
             listeners: list[can.Listener] = [open_logger(args.log)] if args.log else []
@@ -107,13 +139,17 @@ def main(argv: Sequence[str] | None = None) -> int:
                 bus.shutdown()
             if args.verbose:
                 wall = time.perf_counter() - t0
-                print(f"plant-emulator: {ticks} lockstep ticks in {wall:.2f} s "
-                      f"(realtime factor {ticks * config.tick / wall:.1f}); TCU went quiet: {bool(late)}; "
-                      f"command timeouts {emu.command_timeouts}", file=sys.stderr)
+                print(
+                    f"plant-emulator: {ticks} lockstep ticks in {wall:.2f} s "
+                    f"(realtime factor {ticks * config.tick / wall:.1f}); TCU went quiet: {bool(late)}; "
+                    f"command timeouts {emu.command_timeouts}",
+                    file=sys.stderr,
+                )
             return 0
         args.duration = scenario.duration
-        return run_node("plant-emulator", args, bus, emu, None, None,
-                        lambda: f"command timeouts {emu.command_timeouts}")
+        return run_node(
+            "plant-emulator", args, bus, emu, None, None, lambda: f"command timeouts {emu.command_timeouts}"
+        )
     except TccError as exc:
         print(f"plant-emulator: error: {exc}", file=sys.stderr)
         return 2

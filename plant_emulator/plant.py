@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 
@@ -65,8 +66,8 @@ def perturbed(model: NominalModel, pct: float, seed: int) -> NominalModel:
         return model
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0x3157]))
 
-    def scale(obj: TorqueConverterParams | ClutchParams | DrivelineParams, skip: tuple[str, ...]) -> object:
-        changes = {}
+    def scale(obj: TorqueConverterParams | ClutchParams | DrivelineParams, skip: tuple[str, ...]) -> Any:
+        changes: dict[str, Any] = {}
         for name, value, _unit, _src in obj.describe():
             if name in skip or not isinstance(value, float):
                 continue
@@ -74,9 +75,9 @@ def perturbed(model: NominalModel, pct: float, seed: int) -> NominalModel:
         return replace(obj, **changes)
 
     return NominalModel(
-        converter=scale(model.converter, ("q_linearization",)),  # type: ignore[arg-type]
-        clutch=scale(model.clutch, ("p_max",)),  # type: ignore[arg-type]
-        driveline=scale(model.driveline, ("gravity",)),  # type: ignore[arg-type]
+        converter=scale(model.converter, ("q_linearization",)),
+        clutch=scale(model.clutch, ("p_max",)),
+        driveline=scale(model.driveline, ("gravity",)),
     )
 
 
@@ -197,8 +198,9 @@ class Plant:
         t_ds = self.config.model.converter.i_stator * d[2]
         deriv = tc.derivatives
 
-        def f(x: tuple[float, float, float, float, float, float], t_engine: float
-              ) -> tuple[float, float, float, float, float, float]:
+        def f(
+            x: tuple[float, float, float, float, float, float], t_engine: float
+        ) -> tuple[float, float, float, float, float, float]:
             wp, wt, ws, q, phi, wv = x
             shaft = k_s * phi + c_s * (wt - wv)
             dwp, dwt, dws, dq = deriv((wp, wt, ws, q), t_engine + t_dp, shaft, pressure, t_ds)
@@ -217,12 +219,39 @@ class Plant:
             t_engine = torque(th + h * wp0, mean)
             hh = 0.5 * h
             k1 = f(x, te0)
-            k2 = f((x[0] + hh * k1[0], x[1] + hh * k1[1], x[2] + hh * k1[2], x[3] + hh * k1[3],
-                    x[4] + hh * k1[4], x[5] + hh * k1[5]), te_half)
-            k3 = f((x[0] + hh * k2[0], x[1] + hh * k2[1], x[2] + hh * k2[2], x[3] + hh * k2[3],
-                    x[4] + hh * k2[4], x[5] + hh * k2[5]), te_half)
-            k4 = f((x[0] + h * k3[0], x[1] + h * k3[1], x[2] + h * k3[2], x[3] + h * k3[3],
-                    x[4] + h * k3[4], x[5] + h * k3[5]), t_engine)
+            k2 = f(
+                (
+                    x[0] + hh * k1[0],
+                    x[1] + hh * k1[1],
+                    x[2] + hh * k1[2],
+                    x[3] + hh * k1[3],
+                    x[4] + hh * k1[4],
+                    x[5] + hh * k1[5],
+                ),
+                te_half,
+            )
+            k3 = f(
+                (
+                    x[0] + hh * k2[0],
+                    x[1] + hh * k2[1],
+                    x[2] + hh * k2[2],
+                    x[3] + hh * k2[3],
+                    x[4] + hh * k2[4],
+                    x[5] + hh * k2[5],
+                ),
+                te_half,
+            )
+            k4 = f(
+                (
+                    x[0] + h * k3[0],
+                    x[1] + h * k3[1],
+                    x[2] + h * k3[2],
+                    x[3] + h * k3[3],
+                    x[4] + h * k3[4],
+                    x[5] + h * k3[5],
+                ),
+                t_engine,
+            )
             h6 = h / 6.0
             ws_new = x[2] + h6 * (k1[2] + 2.0 * k2[2] + 2.0 * k3[2] + k4[2])
             x = (

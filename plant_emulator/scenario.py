@@ -17,6 +17,7 @@ point; a point marked ``"ramp"`` is reached linearly from the previous point ins
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 from dataclasses import dataclass, field
@@ -37,7 +38,7 @@ class Profile:
     def parse(cls, raw: Any, what: str) -> Profile:
         if not isinstance(raw, list) or not raw:
             raise ScenarioError(f"{what}: expected a non-empty list of [t, value] points")
-        pts = []
+        pts: list[tuple[float, float, str]] = []
         for i, p in enumerate(raw):
             if not isinstance(p, list) or len(p) not in (2, 3):
                 raise ScenarioError(f"{what}[{i}]: expected [t, value] or [t, value, kind], got {p!r}")
@@ -58,7 +59,7 @@ class Profile:
         pts = self.points
         if t <= pts[0][0]:
             return pts[0][1]
-        for (t0, v0, _k0), (t1, v1, k1) in zip(pts, pts[1:], strict=False):
+        for (t0, v0, _k0), (t1, v1, k1) in itertools.pairwise(pts):
             if t < t1:
                 if k1 == "ramp" and t1 > t0:
                     return v0 + (v1 - v0) * (t - t0) / (t1 - t0)
@@ -81,8 +82,17 @@ class Scenario:
     def from_dict(cls, raw: Any, source: str = "scenario") -> Scenario:
         if not isinstance(raw, dict):
             raise ScenarioError(f"{source}: expected a JSON object")
-        known = {"name", "duration", "slip_target", "slip_control", "engine_torque", "initial_pump_rpm",
-                 "initial_slip_rpm", "faults", "description"}
+        known = {
+            "name",
+            "duration",
+            "slip_target",
+            "slip_control",
+            "engine_torque",
+            "initial_pump_rpm",
+            "initial_slip_rpm",
+            "faults",
+            "description",
+        }
         unknown = set(raw) - known
         if unknown:
             raise ScenarioError(f"{source}: unknown keys {sorted(unknown)}")
@@ -144,6 +154,14 @@ def load_scenario(name_or_path: str, duration: float | None = None) -> Scenario:
     if duration is not None:
         if not (math.isfinite(duration) and duration > 0):
             raise ScenarioError(f"duration must be a positive number of seconds, got {duration}")
-        sc = Scenario(sc.name, duration, sc.slip_target, sc.slip_control, sc.engine_torque,
-                      sc.initial_pump_rpm, sc.initial_slip_rpm, sc.faults)
+        sc = Scenario(
+            sc.name,
+            duration,
+            sc.slip_target,
+            sc.slip_control,
+            sc.engine_torque,
+            sc.initial_pump_rpm,
+            sc.initial_slip_rpm,
+            sc.faults,
+        )
     return sc

@@ -132,21 +132,48 @@ class EmulatorCore:
             request = (1.0 if sc.slip_control(t_sim) > 0.5 else 0.0, sc.slip_target(t_sim))
             if k % self._tester_every == 0 or request != self._last_request:
                 self._last_request = request
-                frames.append(self.tester_tx.frame("TESTER_REQUEST", {
-                    "SlipControlEnable": request[0], "SlipTargetRequest": request[1]}, now))
+                frames.append(
+                    self.tester_tx.frame(
+                        "TESTER_REQUEST", {"SlipControlEnable": request[0], "SlipTargetRequest": request[1]}, now
+                    )
+                )
         if cfg.send_truth:
-            frames.append(self.debug_tx.frame("PLANT_TRUTH_SPEEDS", {
-                "TruthPumpSpeed": truth.omega_p * RPM_PER_RAD_S, "TruthTurbineSpeed": truth.omega_t * RPM_PER_RAD_S,
-                "TruthStatorSpeed": truth.omega_s * RPM_PER_RAD_S, "TruthSimTime": (k % 65536) * 1.0,
-            }, now))
-            frames.append(self.debug_tx.frame("PLANT_TRUTH_TORQUES", {
-                "TruthClutchTorque": truth.clutch_torque, "TruthDisturbance": truth.slip_disturbance,
-                "TruthClutchPressure": truth.clutch_pressure / PA_PER_KPA, "TruthEngineTorque": truth.engine_torque,
-            }, now))
+            frames.append(
+                self.debug_tx.frame(
+                    "PLANT_TRUTH_SPEEDS",
+                    {
+                        "TruthPumpSpeed": truth.omega_p * RPM_PER_RAD_S,
+                        "TruthTurbineSpeed": truth.omega_t * RPM_PER_RAD_S,
+                        "TruthStatorSpeed": truth.omega_s * RPM_PER_RAD_S,
+                        "TruthSimTime": (k % 65536) * 1.0,
+                    },
+                    now,
+                )
+            )
+            frames.append(
+                self.debug_tx.frame(
+                    "PLANT_TRUTH_TORQUES",
+                    {
+                        "TruthClutchTorque": truth.clutch_torque,
+                        "TruthDisturbance": truth.slip_disturbance,
+                        "TruthClutchPressure": truth.clutch_pressure / PA_PER_KPA,
+                        "TruthEngineTorque": truth.engine_torque,
+                    },
+                    now,
+                )
+            )
         wp, wt = truth.measured_pump, truth.measured_turbine
-        frames.append(self.tx.frame("SPEED_SENSORS", {  # last: it triggers the TCU's lockstep tick
-            "PumpSpeedValid": 1.0 if wp > 0 else 0.0, "TurbineSpeedValid": 1.0 if wt > 0 else 0.0,
-            "PumpSpeed": wp * RPM_PER_RAD_S, "TurbineSpeed": wt * RPM_PER_RAD_S,
-        }, now))
+        frames.append(
+            self.tx.frame(
+                "SPEED_SENSORS",
+                {  # last: it triggers the TCU's lockstep tick
+                    "PumpSpeedValid": 1.0 if wp > 0 else 0.0,
+                    "TurbineSpeedValid": 1.0 if wt > 0 else 0.0,
+                    "PumpSpeed": wp * RPM_PER_RAD_S,
+                    "TurbineSpeed": wt * RPM_PER_RAD_S,
+                },
+                now,
+            )
+        )
         self.k += 1
         return frames

@@ -46,8 +46,9 @@ def _target(t: float) -> float:
     return 100.0 if t < 6.0 else 50.0 if t < 8.0 else 25.0
 
 
-def closed_loop_comparison(duration: float = 10.0, engage: float = 2.0, linear_start: float = 4.0,
-                           seed: int = 0) -> Comparison:
+def closed_loop_comparison(
+    duration: float = 10.0, engage: float = 2.0, linear_start: float = 4.0, seed: int = 0
+) -> Comparison:
     """Run the nonlinear plant and the linear physical-form model under the same PI slip loop."""
     nominal = NominalModel()
     plant = Plant(PlantConfig(model=nominal, seed=seed))
@@ -199,8 +200,9 @@ def write_figures(out: Path, seed: int = 0) -> list[Path]:
 def figures_main(argv: Sequence[str]) -> int:
     import sys
 
-    p = argparse.ArgumentParser(prog="plant-emulator figures",
-                                description="Write PNGs equivalent to the thesis' Figures 2.2, 2.3 and 2.4.")
+    p = argparse.ArgumentParser(
+        prog="plant-emulator figures", description="Write PNGs equivalent to the thesis' Figures 2.2, 2.3 and 2.4."
+    )
     p.add_argument("--out", required=True, metavar="DIR")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(list(argv))
@@ -214,9 +216,11 @@ def figures_main(argv: Sequence[str]) -> int:
     dev = slip_region_deviation(c)
     dev_all = slip_region_deviation(c, steady_only=False)
     flow = c.flow[c.t >= c.linear_start]
-    print(f"slip region, linear vs nonlinear (5 Hz LP), max deviation in steady slip control: pump "
-          f"{dev['pump']:.1f} RPM, turbine {dev['turbine']:.1f} RPM, slip {dev['slip']:.1f} RPM (mean "
-          f"{dev['slip_mean']:.1f}); including the "
-          f"0.5 s after each target step: slip {dev_all['slip']:.1f} RPM; nonlinear flow {flow.min():.4f}-"
-          f"{flow.max():.4f} m^3/s vs 0.032")
+    print(
+        f"slip region, linear vs nonlinear (5 Hz LP), max deviation in steady slip control: pump "
+        f"{dev['pump']:.1f} RPM, turbine {dev['turbine']:.1f} RPM, slip {dev['slip']:.1f} RPM (mean "
+        f"{dev['slip_mean']:.1f}); including the "
+        f"0.5 s after each target step: slip {dev_all['slip']:.1f} RPM; nonlinear flow {flow.min():.4f}-"
+        f"{flow.max():.4f} m^3/s vs 0.032"
+    )
     return 0 if math.isfinite(dev["slip"]) else 1

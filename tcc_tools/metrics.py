@@ -53,9 +53,19 @@ def slip_metrics(data: dict[str, np.ndarray]) -> dict[str, Any]:
     target = data["target_rpm"]
     engaged = np.flatnonzero(data["mode"] == SLIP_MODE)
     out: dict[str, Any] = {"engaged_at_s": math.nan}
-    nan_metrics = dict.fromkeys(("lockup_events", "lockup_time_s", "coupled_time_s", "rms_error_rpm",
-                                 "max_abs_error_rpm", "tracking_rms_rpm", "isolation_ratio", "min_slip_rpm"),
-                                math.nan)
+    nan_metrics = dict.fromkeys(
+        (
+            "lockup_events",
+            "lockup_time_s",
+            "coupled_time_s",
+            "rms_error_rpm",
+            "max_abs_error_rpm",
+            "tracking_rms_rpm",
+            "isolation_ratio",
+            "min_slip_rpm",
+        ),
+        math.nan,
+    )
     out["pressure_max_kpa"] = float(np.nanmax(data["pressure_cmd_kpa"])) if len(t) else math.nan
     if len(engaged) == 0 or len(t) < 2:
         out.update(nan_metrics)

@@ -15,9 +15,21 @@ import numpy as np
 from tcu.codec import Contract
 
 COLUMNS = (
-    "t", "pump_rpm", "turbine_rpm", "stator_rpm", "meas_pump_rpm", "meas_turbine_rpm", "target_rpm",
-    "enabled", "mode", "pressure_cmd_kpa", "clutch_torque_nm", "disturbance_nm", "est_disturbance_nm",
-    "engine_torque_nm", "clutch_pressure_kpa",
+    "t",
+    "pump_rpm",
+    "turbine_rpm",
+    "stator_rpm",
+    "meas_pump_rpm",
+    "meas_turbine_rpm",
+    "target_rpm",
+    "enabled",
+    "mode",
+    "pressure_cmd_kpa",
+    "clutch_torque_nm",
+    "disturbance_nm",
+    "est_disturbance_nm",
+    "engine_torque_nm",
+    "clutch_pressure_kpa",
 )
 
 
@@ -39,11 +51,17 @@ class Recorder:
         self._truth_id = self._ids.get("PLANT_TRUTH_SPEEDS")
         self._sensor_id = self._ids.get("SPEED_SENSORS")
         self._map = {
-            "PLANT_TRUTH_SPEEDS": (("TruthPumpSpeed", "pump_rpm"), ("TruthTurbineSpeed", "turbine_rpm"),
-                                   ("TruthStatorSpeed", "stator_rpm")),
-            "PLANT_TRUTH_TORQUES": (("TruthClutchTorque", "clutch_torque_nm"), ("TruthDisturbance", "disturbance_nm"),
-                                    ("TruthClutchPressure", "clutch_pressure_kpa"),
-                                    ("TruthEngineTorque", "engine_torque_nm")),
+            "PLANT_TRUTH_SPEEDS": (
+                ("TruthPumpSpeed", "pump_rpm"),
+                ("TruthTurbineSpeed", "turbine_rpm"),
+                ("TruthStatorSpeed", "stator_rpm"),
+            ),
+            "PLANT_TRUTH_TORQUES": (
+                ("TruthClutchTorque", "clutch_torque_nm"),
+                ("TruthDisturbance", "disturbance_nm"),
+                ("TruthClutchPressure", "clutch_pressure_kpa"),
+                ("TruthEngineTorque", "engine_torque_nm"),
+            ),
             "SPEED_SENSORS": (("PumpSpeed", "meas_pump_rpm"), ("TurbineSpeed", "meas_turbine_rpm")),
             "TESTER_REQUEST": (("SlipTargetRequest", "target_rpm"), ("SlipControlEnable", "enabled")),
             "TCC_COMMAND": (("TccMode", "mode"), ("ClutchPressureCmd", "pressure_cmd_kpa")),

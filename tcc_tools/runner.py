@@ -25,6 +25,7 @@ from tcc_tools.metrics import slip_metrics
 from tcc_tools.recorder import Recorder
 from tcu.bus import open_logger
 from tcu.codec import Contract
+from tcu.controllers.design import Cancellation
 from tcu.controllers.slip import ControllerConfig
 from tcu.errors import ConfigError
 from tcu.scheduler import TickStats, deliver, send_all
@@ -76,12 +77,18 @@ class _Feed(can.Listener):
 
 def build_nodes(spec: RunSpec, contract: Contract) -> tuple[TcuCore, EmulatorCore]:
     scenario = load_scenario(spec.scenario, spec.duration)
-    tcu = TcuCore(TcuConfig(controller=spec.controller,
-                            control=ControllerConfig(cancellation=spec.cancellation)), contract)  # type: ignore[arg-type]
-    emu = EmulatorCore(EmulatorConfig(
-        scenario=scenario, level_pct=spec.level_pct, seed=spec.seed, mismatch_pct=spec.mismatch_pct,
-        torque_signal_error_pct=spec.torque_signal_error_pct,
-    ), contract)
+    cancellation: Cancellation = "pinv" if spec.cancellation == "pinv" else "steady"
+    tcu = TcuCore(TcuConfig(controller=spec.controller, control=ControllerConfig(cancellation=cancellation)), contract)
+    emu = EmulatorCore(
+        EmulatorConfig(
+            scenario=scenario,
+            level_pct=spec.level_pct,
+            seed=spec.seed,
+            mismatch_pct=spec.mismatch_pct,
+            torque_signal_error_pct=spec.torque_signal_error_pct,
+        ),
+        contract,
+    )
     return tcu, emu
 
 

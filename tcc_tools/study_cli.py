@@ -21,8 +21,16 @@ from tcu.controllers.slip import CONTROLLERS
 from tcu.errors import ConfigError, TccError
 
 METRIC_ORDER = (
-    "lockup_events", "lockup_time_s", "coupled_time_s", "rms_error_rpm", "max_abs_error_rpm",
-    "tracking_rms_rpm", "isolation_ratio", "min_slip_rpm", "pressure_max_kpa", "tick_us_median",
+    "lockup_events",
+    "lockup_time_s",
+    "coupled_time_s",
+    "rms_error_rpm",
+    "max_abs_error_rpm",
+    "tracking_rms_rpm",
+    "isolation_ratio",
+    "min_slip_rpm",
+    "pressure_max_kpa",
+    "tick_us_median",
     "realtime_factor",
 )
 
@@ -36,10 +44,17 @@ def _fmt(v: Any) -> str:
 def cmd_run(args: argparse.Namespace) -> int:
     from tcc_tools.runner import RunSpec, run_closed_loop
 
-    spec = RunSpec(controller=args.controller, level_pct=args.level, seed=args.seed, scenario=args.scenario,
-                   duration=args.duration, mismatch_pct=args.mismatch,
-                   torque_signal_error_pct=args.torque_signal_error, cancellation=args.cancellation,
-                   faults=args.faults)
+    spec = RunSpec(
+        controller=args.controller,
+        level_pct=args.level,
+        seed=args.seed,
+        scenario=args.scenario,
+        duration=args.duration,
+        mismatch_pct=args.mismatch,
+        torque_signal_error_pct=args.torque_signal_error,
+        cancellation=args.cancellation,
+        faults=args.faults,
+    )
     result = run_closed_loop(spec, trace=args.trace)
     m = result.metrics
     if args.plot:
@@ -49,8 +64,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(m, sort_keys=False, default=float))
     else:
-        print(f"{m['controller']}  level {m['level_pct']:g} %  seed {m['seed']}  scenario {m['scenario']}  "
-              f"{m['duration_s']:g} s simulated, engaged at {_fmt(m['engaged_at_s'])} s")
+        print(
+            f"{m['controller']}  level {m['level_pct']:g} %  seed {m['seed']}  scenario {m['scenario']}  "
+            f"{m['duration_s']:g} s simulated, engaged at {_fmt(m['engaged_at_s'])} s"
+        )
         for k in METRIC_ORDER:
             print(f"  {k:<20} {_fmt(m[k])}")
         if m.get("rejected_frames"):
@@ -85,8 +102,11 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     if args.seeds < 1:
         raise ConfigError("--seeds must be >= 1")
     spec = SweepSpec(
-        controllers=tuple(controllers), levels=tuple(_csv_floats(args.levels, "--levels")), seeds=args.seeds,
-        plants=tuple(plants), mismatch_pct=args.mismatch,
+        controllers=tuple(controllers),
+        levels=tuple(_csv_floats(args.levels, "--levels")),
+        seeds=args.seeds,
+        plants=tuple(plants),
+        mismatch_pct=args.mismatch,
         torque_signal_errors=tuple(_csv_floats(args.torque_signal_errors, "--torque-signal-errors")),
         duration=args.duration,
     )
@@ -113,8 +133,12 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--scenario", default="thesis")
     r.add_argument("--mismatch", type=float, default=0.0, metavar="PCT")
     r.add_argument("--torque-signal-error", type=float, default=0.0, metavar="PCT")
-    r.add_argument("--cancellation", choices=("steady", "pinv"), default="steady",
-                   help="disturbance cancellation gain: slip-steady-state (default) or the thesis' B+")
+    r.add_argument(
+        "--cancellation",
+        choices=("steady", "pinv"),
+        default="steady",
+        help="disturbance cancellation gain: slip-steady-state (default) or the thesis' B+",
+    )
     r.add_argument("--faults", metavar="NAME", help="a built-in fault set (tcc-study faults --list)")
     r.add_argument("--trace", metavar="FILE", help="write every frame (.log = candump -L, .asc, .blf, ...)")
     r.add_argument("--plot", metavar="PNG", help="write a figure of the run")

@@ -30,6 +30,8 @@ def open_bus(
     if options.get("interface") in (None, "virtual"):
         options.setdefault("preserve_timestamps", True)
     if options.get("interface") == "socketcan":
+        if not options.get("channel"):
+            raise ConfigError("--channel is required with the socketcan interface (e.g. vcan0 or can0)")
         options.pop("bitrate", None)  # SocketCAN bitrate is set with `ip link`, not per socket
     try:
         return can.Bus(**options)
@@ -43,15 +45,21 @@ def open_bus(
         raise BusError(f"cannot open CAN bus interface={iface} channel={chan}: {exc}") from exc
 
 
-def open_logger(path: str | Path) -> can.Listener:
-    """A python-can writer chosen by extension (``.log`` = candump -L)."""
+def check_log_path(path: str | Path) -> Path:
+    """Validate a log file name before anything is opened."""
     p = Path(path)
     if p.suffix.lower() not in LOG_SUFFIXES:
         raise ConfigError(f"log file {p}: unknown format {p.suffix!r}; use one of {', '.join(LOG_SUFFIXES)}")
     if not p.parent.exists():
         raise ConfigError(f"log file {p}: folder {p.parent} does not exist")
+    return p
+
+
+def open_logger(path: str | Path) -> can.Listener:
+    """A python-can writer chosen by extension (``.log`` = candump -L)."""
+    p = check_log_path(path)
     try:
-        return can.Logger(str(p))  # type: ignore[return-value]
+        return can.Logger(str(p))
     except (OSError, ValueError) as exc:
         raise ConfigError(f"cannot open log file {p}: {exc}") from exc
 

@@ -19,7 +19,7 @@ from typing import Any
 
 import can
 
-from tcu.bus import open_bus, open_logger
+from tcu.bus import check_log_path, open_bus, open_logger
 from tcu.codec import Contract
 from tcu.controllers.slip import CONTROLLERS
 from tcu.errors import ConfigError, TccError
@@ -36,11 +36,19 @@ def add_bus_options(p: argparse.ArgumentParser) -> None:
 
 
 def add_run_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--mode", choices=("realtime", "lockstep"), default="realtime",
-                   help="realtime: 1 ms wall-clock tick; lockstep: one tick per received sensor sample")
+    p.add_argument(
+        "--mode",
+        choices=("realtime", "lockstep"),
+        default="realtime",
+        help="realtime: 1 ms wall-clock tick; lockstep: one tick per received sensor sample",
+    )
     p.add_argument("--duration", type=float, help="stop after this many seconds (default: run until stopped)")
-    p.add_argument("--log", metavar="FILE", help="log every frame sent and received (.log = candump -L, "
-                   ".asc, .blf, .trc, .csv: any format python-can writes)")
+    p.add_argument(
+        "--log",
+        metavar="FILE",
+        help="log every frame sent and received (.log = candump -L, "
+        ".asc, .blf, .trc, .csv: any format python-can writes)",
+    )
     p.add_argument("-v", "--verbose", action="store_true", help="print state changes and a summary")
 
 
@@ -50,8 +58,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--controller", choices=CONTROLLERS, default="idobc", help="slip controller (default idobc)")
     p.add_argument("--dbc", help="CAN database (default: the packaged dbc/tcc.dbc)")
     p.add_argument("--slip-target", type=float, metavar="RPM", help="fixed slip target, overrides the tester's")
-    p.add_argument("--no-tester", action="store_true",
-                   help="enable slip control without a tester request (uses --slip-target, default 50 RPM)")
+    p.add_argument(
+        "--no-tester",
+        action="store_true",
+        help="enable slip control without a tester request (uses --slip-target, default 50 RPM)",
+    )
     add_run_options(p)
     return p
 
@@ -96,8 +107,11 @@ def run_node(
         with contextlib.suppress(Exception):
             bus.shutdown()
     if args.verbose:
-        print(f"{prog}: {stats.ticks} ticks, {stats.missed} missed, step median {stats.median_us():.1f} us, "
-              f"p99 {stats.p99_us():.1f} us; {summary()}", file=sys.stderr)
+        print(
+            f"{prog}: {stats.ticks} ticks, {stats.missed} missed, step median {stats.median_us():.1f} us, "
+            f"p99 {stats.p99_us():.1f} us; {summary()}",
+            file=sys.stderr,
+        )
     return 0
 
 
@@ -115,6 +129,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             always_enabled=args.no_tester,
         )
         core = TcuCore(config, contract)
+        if args.log:
+            check_log_path(args.log)
         bus = open_bus(args.interface, args.channel, args.bitrate)
         if args.mode == "lockstep":
             # announce ourselves so a lockstep emulator knows the TCU is listening
@@ -123,8 +139,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         def summary() -> str:
             c = core.counters
-            return (f"state {core.state.name}, fail-safe entries {c.failsafe_entries}, "
-                    f"rejected frames {core.rx.rejected_total}, overruns {c.overruns}")
+            return (
+                f"state {core.state.name}, fail-safe entries {c.failsafe_entries}, "
+                f"rejected frames {core.rx.rejected_total}, overruns {c.overruns}"
+            )
 
         return run_node("tcu", args, bus, core, contract.spec("SPEED_SENSORS").frame_id, core.shutdown_frames, summary)
     except TccError as exc:

@@ -229,7 +229,7 @@ class Transmitter:
             self.encode_errors += 1
             raw = bytearray(spec.length)
         if spec.e2e:
-            p01.e2e_p01_protect(raw, spec.data_id, increment_counter=False)
+            p01.e2e_p01_protect(raw, spec.data_id or 0, increment_counter=False)
         return bytes(raw)
 
     def frame(self, name: str, values: dict[str, float], timestamp: float = 0.0) -> can.Message:
@@ -333,7 +333,7 @@ class Receiver:
         data = msg.data
         if len(data) != spec.length or msg.dlc != spec.length:
             return self._bad(st, Classification.WRONG_LENGTH)
-        if spec.e2e and not p01.e2e_p01_check(bytearray(data), spec.data_id):
+        if spec.data_id is not None and not p01.e2e_p01_check(bytearray(data), spec.data_id):
             return self._bad(st, Classification.WRONG_CRC)
         try:
             values = spec.message.decode(bytes(data), decode_choices=False, scaling=True)
@@ -344,8 +344,8 @@ class Receiver:
             if not (lo <= v <= hi):
                 return self._bad(st, Classification.OUT_OF_RANGE)
         result = Classification.OK
-        if spec.e2e:
-            counter = int(values[spec.counter_signal])  # type: ignore[index]
+        if spec.counter_signal is not None:
+            counter = int(values[spec.counter_signal])
             last = st.last_counter
             if last is not None:
                 delta = (counter - last) % COUNTER_MODULO

@@ -56,8 +56,14 @@ class TickStats:
         return s[min(len(s) - 1, int(0.99 * len(s)))] * 1e6
 
 
-def send_all(bus: can.BusABC, node: Node, frames: Iterable[can.Message], now: float,
-             listeners: Iterable[can.Listener] = (), stats: TickStats | None = None) -> None:
+def send_all(
+    bus: can.BusABC,
+    node: Node,
+    frames: Iterable[can.Message],
+    now: float,
+    listeners: Iterable[can.Listener] = (),
+    stats: TickStats | None = None,
+) -> None:
     """Send frames; a failed send is counted and reported to the node (bus error), never raised."""
     for msg in frames:
         msg.timestamp = now
@@ -72,9 +78,15 @@ def send_all(bus: can.BusABC, node: Node, frames: Iterable[can.Message], now: fl
             listener.on_message_received(msg)
 
 
-def deliver(bus: can.BusABC, node: Node, now: float, listeners: Iterable[can.Listener] = (),
-            timestamp: float | None = None, until: Callable[[can.Message], bool] | None = None,
-            timeout: float = 0.0) -> int:
+def deliver(
+    bus: can.BusABC,
+    node: Node,
+    now: float,
+    listeners: Iterable[can.Listener] = (),
+    timestamp: float | None = None,
+    until: Callable[[can.Message], bool] | None = None,
+    timeout: float = 0.0,
+) -> int:
     """Feed every pending frame of ``bus`` to ``node``.  With ``until``, keep waiting (up to ``timeout``
     s of wall time, blocking in ``recv``) until a frame satisfying it arrived.  Returns frames fed."""
     n = 0
@@ -104,8 +116,14 @@ def deliver(bus: can.BusABC, node: Node, now: float, listeners: Iterable[can.Lis
 class RealtimeScheduler:
     """Run ``node`` every ``period`` s against ``bus`` until ``stop`` is set or ``duration`` elapsed."""
 
-    def __init__(self, bus: can.BusABC, node: Node, period: float = 1e-3,
-                 listeners: Iterable[can.Listener] = (), clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(
+        self,
+        bus: can.BusABC,
+        node: Node,
+        period: float = 1e-3,
+        listeners: Iterable[can.Listener] = (),
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
         self.bus = bus
         self.node = node
         self.period = period
@@ -152,8 +170,15 @@ class RealtimeScheduler:
 class LockstepScheduler:
     """Tick ``node`` once per received frame with ID ``trigger_id``; time = ticks x period."""
 
-    def __init__(self, bus: can.BusABC, node: Node, trigger_id: int, period: float = 1e-3,
-                 listeners: Iterable[can.Listener] = (), idle_timeout: float = 2.0) -> None:
+    def __init__(
+        self,
+        bus: can.BusABC,
+        node: Node,
+        trigger_id: int,
+        period: float = 1e-3,
+        listeners: Iterable[can.Listener] = (),
+        idle_timeout: float = 2.0,
+    ) -> None:
         self.bus = bus
         self.node = node
         self.trigger_id = trigger_id
@@ -171,9 +196,15 @@ class LockstepScheduler:
             now = k * self.period
             if duration is not None and now >= duration:
                 break
-            got = deliver(self.bus, self.node, now, self.listeners, timestamp=now,
-                          until=lambda m: m.arbitration_id == self.trigger_id and not m.is_error_frame,
-                          timeout=timeout)
+            got = deliver(
+                self.bus,
+                self.node,
+                now,
+                self.listeners,
+                timestamp=now,
+                until=lambda m: m.arbitration_id == self.trigger_id and not m.is_error_frame,
+                timeout=timeout,
+            )
             if got == 0:
                 break  # the peer went quiet: lockstep ends
             timeout = self.idle_timeout

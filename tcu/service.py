@@ -80,13 +80,23 @@ class TcuConfig:
     def __post_init__(self) -> None:
         if self.controller not in CONTROLLERS:
             raise ConfigError(f"unknown controller {self.controller!r}; choose one of {', '.join(CONTROLLERS)}")
-        for name in ("tick", "engage_rate", "release_rate", "entry_margin", "entry_pressure_max",
-                     "recovery_time", "max_reverse_slip_rpm", "max_accel", "dropout_rpm"):
+        for name in (
+            "tick",
+            "engage_rate",
+            "release_rate",
+            "entry_margin",
+            "entry_pressure_max",
+            "recovery_time",
+            "max_reverse_slip_rpm",
+            "max_accel",
+            "dropout_rpm",
+        ):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"TCU config: {name} must be a finite positive number, got {v!r}")
-        if self.slip_target is not None and not (math.isfinite(self.slip_target) and 0 < self.slip_target
-                                                 <= 500 * RAD_S_PER_RPM):
+        if self.slip_target is not None and not (
+            math.isfinite(self.slip_target) and 0 < self.slip_target <= 500 * RAD_S_PER_RPM
+        ):
             raise ConfigError(f"slip target must be in (0, 500] RPM, got {self.slip_target * RPM_PER_RAD_S!r}")
 
 
@@ -275,27 +285,48 @@ class TcuCore:
         k = self.counters.ticks - 1
         frames = []
         if k % self._command_every == 0:
-            frames.append(self.tx.frame("TCC_COMMAND", {
-                "TccMode": float(self.state), "ClutchPressureCmd": self.pressure / PA_PER_KPA,
-            }, now))
+            frames.append(
+                self.tx.frame(
+                    "TCC_COMMAND",
+                    {
+                        "TccMode": float(self.state),
+                        "ClutchPressureCmd": self.pressure / PA_PER_KPA,
+                    },
+                    now,
+                )
+            )
         if k % self._status_every == 0:
             frames.append(self.status_frame(now, slip))
         if k % self._diag_every == 0:
             c = self.counters
-            frames.append(self.tx.frame("TCU_DIAG", {
-                "OverrunCount": min(c.overruns, 65535), "RejectedFrames": min(self.rx.rejected_total, 65535),
-                "FailSafeEntries": min(c.failsafe_entries, 255), "ForeignCommandFrames": min(c.foreign_commands, 255),
-            }, now))
+            frames.append(
+                self.tx.frame(
+                    "TCU_DIAG",
+                    {
+                        "OverrunCount": min(c.overruns, 65535),
+                        "RejectedFrames": min(self.rx.rejected_total, 65535),
+                        "FailSafeEntries": min(c.failsafe_entries, 255),
+                        "ForeignCommandFrames": min(c.foreign_commands, 255),
+                    },
+                    now,
+                )
+            )
         return frames
 
     def status_frame(self, now: float, slip: float | None = None) -> can.Message:
         slip = self.omega_p - self.omega_t if slip is None else slip
-        return self.tx.frame("TCU_STATUS", {
-            "TccState": float(self.state), "ActiveController": float(self.controller.code),
-            "FaultFlags": float(int(self.faults) & 0xFF), "SlipTarget": self.slip_target * RPM_PER_RAD_S,
-            "MeasuredSlip": slip * RPM_PER_RAD_S,
-            "EstDisturbance": self.controller.record.disturbance if self.state == TccState.SLIP else 0.0,
-        }, now)
+        return self.tx.frame(
+            "TCU_STATUS",
+            {
+                "TccState": float(self.state),
+                "ActiveController": float(self.controller.code),
+                "FaultFlags": float(int(self.faults) & 0xFF),
+                "SlipTarget": self.slip_target * RPM_PER_RAD_S,
+                "MeasuredSlip": slip * RPM_PER_RAD_S,
+                "EstDisturbance": self.controller.record.disturbance if self.state == TccState.SLIP else 0.0,
+            },
+            now,
+        )
 
     def shutdown_frames(self, now: float) -> list[can.Message]:
         """Frames for an orderly stop: pressure 0 in OPEN mode and a final status frame."""

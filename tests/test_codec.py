@@ -32,14 +32,28 @@ def test_production_bus_load_is_at_most_half_a_500k_bus(contract):
     assert frame_bits(8) == 135  # 8-byte standard frame, worst-case stuffing
 
 
-@pytest.mark.parametrize("name", ["SPEED_SENSORS", "ENGINE_TORQUE", "TCC_COMMAND", "TCU_STATUS", "TCU_DIAG",
-                                  "TESTER_REQUEST", "PLANT_TRUTH_SPEEDS", "PLANT_TRUTH_TORQUES"])
+@pytest.mark.parametrize(
+    "name",
+    [
+        "SPEED_SENSORS",
+        "ENGINE_TORQUE",
+        "TCC_COMMAND",
+        "TCU_STATUS",
+        "TCU_DIAG",
+        "TESTER_REQUEST",
+        "PLANT_TRUTH_SPEEDS",
+        "PLANT_TRUTH_TORQUES",
+    ],
+)
 @pytest.mark.parametrize("edge", ["min", "max"])
 def test_round_trip_at_range_limits(contract, name, edge):
     spec = contract.spec(name)
     tx = Transmitter(contract, [name])
-    values = {s: (lo if edge == "min" else hi) for s, (lo, hi) in spec.ranges.items()
-              if s not in (spec.crc_signal, spec.counter_signal)}
+    values = {
+        s: (lo if edge == "min" else hi)
+        for s, (lo, hi) in spec.ranges.items()
+        if s not in (spec.crc_signal, spec.counter_signal)
+    }
     frame = tx.frame(name, values)
     decoded = spec.message.decode(frame.data, decode_choices=False)
     for sig, v in values.items():
@@ -53,7 +67,9 @@ def test_round_trip_at_range_limits(contract, name, edge):
 
 def sensor_frames(contract, n, start=0):
     tx = Transmitter(contract, ["SPEED_SENSORS"])
-    return [tx.frame("SPEED_SENSORS", {"PumpSpeed": 1500.0 + i, "TurbineSpeed": 1450.0}) for i in range(start + n)][start:]
+    return [tx.frame("SPEED_SENSORS", {"PumpSpeed": 1500.0 + i, "TurbineSpeed": 1450.0}) for i in range(start + n)][
+        start:
+    ]
 
 
 def test_single_bit_flip_is_always_wrong_crc(contract):
@@ -112,15 +128,31 @@ def test_foreign_own_id_unknown_error_and_remote(contract):
     assert rx.receive(can.Message(arbitration_id=0x000, data=b"\0" * 8), 0) == Classification.UNKNOWN_ID
     assert rx.receive(can.Message(is_error_frame=True), 0) == Classification.ERROR_FRAME
     assert rx.receive(can.Message(arbitration_id=200, is_remote_frame=True, dlc=6), 0) == Classification.REMOTE_FRAME
-    assert rx.receive(can.Message(arbitration_id=200, data=b"\0" * 3, is_extended_id=False), 0) == Classification.WRONG_LENGTH
-    assert rx.receive(can.Message(arbitration_id=200, data=b"\0" * 6, is_extended_id=True), 0) == Classification.UNKNOWN_ID
+    assert (
+        rx.receive(can.Message(arbitration_id=200, data=b"\0" * 3, is_extended_id=False), 0)
+        == Classification.WRONG_LENGTH
+    )
+    assert (
+        rx.receive(can.Message(arbitration_id=200, data=b"\0" * 6, is_extended_id=True), 0) == Classification.UNKNOWN_ID
+    )
     assert rx.rejected_total == 6
 
 
 def test_out_of_range_value_with_valid_crc_is_rejected(contract):
     spec = contract.spec("SPEED_SENSORS")
-    raw = bytearray(spec.message.encode({"SPD_CRC": 0, "SPD_Counter": 0, "PumpSpeedValid": 1,
-                                          "TurbineSpeedValid": 1, "PumpSpeed": 0, "TurbineSpeed": 0}, strict=False))
+    raw = bytearray(
+        spec.message.encode(
+            {
+                "SPD_CRC": 0,
+                "SPD_Counter": 0,
+                "PumpSpeedValid": 1,
+                "TurbineSpeedValid": 1,
+                "PumpSpeed": 0,
+                "TurbineSpeed": 0,
+            },
+            strict=False,
+        )
+    )
     raw[2], raw[3] = 0xFF, 0xFF  # 16383.75 RPM, above the DBC's 8000
     from e2e import p01
 
@@ -130,14 +162,21 @@ def test_out_of_range_value_with_valid_crc_is_rejected(contract):
 
 
 @settings(max_examples=3000, deadline=None)
-@given(fid=st.integers(0, 0x1FFFFFFF), data=st.binary(max_size=8), ext=st.booleans(),
-       err=st.booleans(), rtr=st.booleans())
+@given(
+    fid=st.integers(0, 0x1FFFFFFF), data=st.binary(max_size=8), ext=st.booleans(), err=st.booleans(), rtr=st.booleans()
+)
 def test_receiver_never_raises(contract, fid, data, ext, err, rtr):
     rx = Receiver(contract, "TCU")
     if not ext:
         fid &= 0x7FF
-    msg = can.Message(arbitration_id=fid, data=data, is_extended_id=ext, is_error_frame=err,
-                      is_remote_frame=rtr and not err, dlc=len(data))
+    msg = can.Message(
+        arbitration_id=fid,
+        data=data,
+        is_extended_id=ext,
+        is_error_frame=err,
+        is_remote_frame=rtr and not err,
+        dlc=len(data),
+    )
     c = rx.receive(msg, 0.0)
     assert isinstance(c, Classification)
     assert sum(rx.counts.values()) == 1
@@ -161,8 +200,9 @@ def test_cantools_reads_our_candump_log_and_dumps_the_dbc(contract, tmp_path):
         writer.on_message_received(f)
     writer.stop()
     dbc = str(contract.path)
-    out = subprocess.run(f"{cantools} decode {dbc}", shell=True, input=log.read_text(), capture_output=True,
-                         text=True, check=True).stdout
+    out = subprocess.run(
+        f"{cantools} decode {dbc}", shell=True, input=log.read_text(), capture_output=True, text=True, check=True
+    ).stdout
     assert "SPEED_SENSORS" in out and "PumpSpeed: 1501.0 rpm" in out
     dump = subprocess.run(f"{cantools} dump {dbc}", shell=True, capture_output=True, text=True, check=True).stdout
     for spec in contract.by_id.values():

@@ -72,8 +72,11 @@ def _simulate_observer(core, m, x0, steps=400, dt=1e-3, d=None):
 def test_observer_state_error_converges_from_a_wrong_start(kind):
     m = physical_form()
     poles = [-15.0, -9.7554]
-    core = (DDobcCore(m, PHYSICAL_W, SLIP_ROW[None, :], poles, [-40, -45, -50, -55, -60]) if kind == "ddobc"
-            else IDobcCore(m, PHYSICAL_W, SLIP_ROW[None, :], poles, [100.0, 100.0], 50.0))
+    core = (
+        DDobcCore(m, PHYSICAL_W, SLIP_ROW[None, :], poles, [-40, -45, -50, -55, -60])
+        if kind == "ddobc"
+        else IDobcCore(m, PHYSICAL_W, SLIP_ROW[None, :], poles, [100.0, 100.0], 50.0)
+    )
     x_true = np.array([130.0, 125.0, -40.0])
     core.reset(m.C @ (x_true + np.array([5.0, -5.0, 60.0])), np.array([0.0]))
     if kind == "ddobc":

@@ -51,10 +51,11 @@ def test_constant_disturbance_is_estimated_within_5_percent_in_150_ms():
 @pytest.mark.parametrize("estimator", ["rls", "lms"])
 def test_40hz_sinusoid_amplitude_and_phase(estimator):
     """Thesis Figs 6.10-6.11 compare LMS and RLS on fast disturbances; here in the thesis form
-    (C = I, the thesis-form defaults: SVF pole 1000 rad/s, RLS lambda 0.8 / LMS mu 0.2 per ms).  With a constant regressor 1_f both reduce to a first-order filter in
+    (C = I, the thesis-form defaults: SVF pole 1000 rad/s, RLS lambda 0.8 / LMS mu 0.2 per ms).
+    With a constant regressor 1_f both reduce to a first-order filter in
     steady state (RLS gain 1 - lambda, NLMS gain mu): with lambda = 1 - mu they are identical, RLS only
     converging faster from its large initial covariance.  The figures printed are the measured ones."""
-    from tcu.controllers.slip import make_thesis_controller, ThesisConfig
+    from tcu.controllers.slip import ThesisConfig, make_thesis_controller
 
     m = thesis_form()
     core = make_thesis_controller("idobc", config=ThesisConfig(estimator=estimator))

@@ -14,5 +14,5 @@ def test_nonlinear_flow_in_slip_is_far_below_the_linearization_constant():
     # pins the measured deviation the README explains: 0.010-0.013 m^3/s at 25-100 RPM slip, not 0.032
     c = closed_loop_comparison()
     q = c.flow[c.t >= 5.0]
-    assert 0.006 < q.min() and q.max() < 0.02
+    assert q.min() > 0.006 and q.max() < 0.02
     assert q.mean() < 0.5 * 0.032

@@ -207,9 +207,12 @@ class IDobcCore:
         A, B, e = self._A, self._B, self._e
         for k, i in enumerate(self.channels):
             dxf = xb[i] - p * xf[i]  # (5.23) D x / F without a derivative
-            z = dxf - sum(A[i][j] * xf[j] for j in range(self.n)) - sum(
-                B[i][j] * uf[j] for j in range(len(uf))
-            ) - e[i] * one_f  # (5.27)
+            z = (
+                dxf
+                - sum(A[i][j] * xf[j] for j in range(self.n))
+                - sum(B[i][j] * uf[j] for j in range(len(uf)))
+                - e[i] * one_f
+            )  # (5.27)
             if saturated <= 0:
                 self.d_hat[k] = self.estimators[k].step(z, one_f, dt)  # (5.31)-(5.36)
         return self.regulator.law(x_bar, r, self.d_hat)
@@ -245,7 +248,7 @@ class DopcCore:
         self.R = float(np.sum(crb**2) / crb.shape[0]) / q_over_r * np.eye(model.B.shape[1])
         self.mu = mu
         self._gain_dt = -1.0
-        self._gain = np.zeros((model.B.shape[1], C_r.shape[0]))
+        self._gain: FloatArray = np.zeros((model.B.shape[1], C_r.shape[0]))
         self.x = np.zeros(model.A.shape[0])
         self.d_hat = np.zeros(C_r.shape[0])
         self._last_r: FloatArray | None = None
@@ -262,7 +265,7 @@ class DopcCore:
     def _gain_for(self, dt: float) -> FloatArray:
         if dt != self._gain_dt:
             cb = self.C_r @ (dt * self.model.B)
-            self._gain = np.linalg.solve(self.R + cb.T @ cb, cb.T)  # (3.14), Q = I
+            self._gain = np.asarray(np.linalg.solve(self.R + cb.T @ cb, cb.T), dtype=float)  # (3.14), Q = I
             self._gain_dt = dt
         return self._gain
 

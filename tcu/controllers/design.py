@@ -97,12 +97,12 @@ def design_regulator(
     n, nr = A.shape[0], V.shape[1]
     if nr < n:
         q, _ = np.linalg.qr(np.hstack((V, np.eye(n))))
-        w_hat: FloatArray | None = q[:, nr]
-        w_hat = w_hat / np.linalg.norm(w_hat)
-        if np.linalg.norm(V.T @ w_hat) > 1e-9:
+        w_vec: FloatArray = q[:, nr] / np.linalg.norm(q[:, nr])
+        if np.linalg.norm(V.T @ w_vec) > 1e-9:
             raise DesignError("could not complete the reachable basis")
-        A_cm = V.T @ A @ w_hat
-        Crw = C_r @ w_hat
+        w_hat: FloatArray | None = w_vec
+        A_cm = V.T @ A @ w_vec
+        Crw = C_r @ w_vec
     else:
         w_hat = None
         A_cm = np.zeros(nr)
@@ -124,7 +124,7 @@ def design_regulator(
         w_hat=w_hat,
         K_c=K_c,
         K=K_c @ V.T,
-        M_inv=np.linalg.inv(M),
+        M_inv=np.asarray(np.linalg.inv(M), dtype=float),
         A_cm=A_cm,
         VtW=V.T @ W,
         Vte=V.T @ model.e,

@@ -99,6 +99,13 @@ def _stator_pole(model: LinearModel) -> float:
     return float(eig.min())
 
 
+def _controller_name(name: str) -> ControllerName:
+    for known in CONTROLLERS:
+        if name == known:
+            return known
+    raise ConfigError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}")
+
+
 def physical_core(name: ControllerName, model: LinearModel, cfg: ControllerConfig) -> Core:
     """The core of controller ``name`` for the physical single-input model."""
     C_r = SLIP_ROW[None, :]
@@ -107,8 +114,16 @@ def physical_core(name: ControllerName, model: LinearModel, cfg: ControllerConfi
         return DDobcCore(model, PHYSICAL_W, C_r, poles, list(cfg.observer_poles), cfg.cancellation)
     if name == "idobc":
         return IDobcCore(
-            model, PHYSICAL_W, C_r, poles, list(cfg.uio_rates), cfg.svf_pole, cfg.estimator,
-            cfg.rls_forgetting, cfg.lms_mu, cfg.cancellation,
+            model,
+            PHYSICAL_W,
+            C_r,
+            poles,
+            list(cfg.uio_rates),
+            cfg.svf_pole,
+            cfg.estimator,
+            cfg.rls_forgetting,
+            cfg.lms_mu,
+            cfg.cancellation,
         )
     if name == "dopc":
         return DopcCore(model, C_r, cfg.dopc_q_over_r, cfg.dopc_mu)
@@ -181,7 +196,9 @@ class SlipController:
         fluid = self._pump_inertia * (float(self._pump_row @ x) + float(self.model.e[0]))
         return max(engine_torque + fluid, 0.0)
 
-    def step(self, omega_p: float, omega_t: float, slip_target: float, engine_torque: float, dt: float) -> ControlRecord:
+    def step(
+        self, omega_p: float, omega_t: float, slip_target: float, engine_torque: float, dt: float
+    ) -> ControlRecord:
         """One control tick: measured speeds (rad/s), slip target (rad/s), broadcast engine torque
         (N·m, NaN when unknown) and the real ``dt`` (s).  Returns the record with the pressure (Pa)."""
         rec = self.record
@@ -190,8 +207,11 @@ class SlipController:
             if not (math.isfinite(omega_p) and math.isfinite(omega_t) and math.isfinite(slip_target) and dt > 0):
                 raise FloatingPointError
             u = self.core.step(
-                np.array([omega_p, omega_t]), np.array([slip_target]), np.array([self._applied]),
-                self._saturation, dt,
+                np.array([omega_p, omega_t]),
+                np.array([slip_target]),
+                np.array([self._applied]),
+                self._saturation,
+                dt,
             )
             request = float(u[0])
             if isinstance(self.core, PiCore):
@@ -230,14 +250,13 @@ def make_slip_controller(
     name: str, nominal: NominalModel | None = None, config: ControllerConfig | None = None
 ) -> SlipController:
     """Build the physical-form controller ``name`` from the TCU's nominal model."""
-    if name not in CONTROLLERS:
-        raise ConfigError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}")
+    name = _controller_name(name)
     nominal = nominal or NominalModel()
     cfg = config or ControllerConfig()
     model = physical_form(nominal)
-    core = physical_core(name, model, cfg)  # type: ignore[arg-type]
+    core = physical_core(name, model, cfg)
     stage = OutputStage(nominal.clutch, rate_limit=cfg.rate_limit)
-    return SlipController(name=name, core=core, model=model, stage=stage, feedforward=(name == "pi"))  # type: ignore[arg-type]
+    return SlipController(name=name, core=core, model=model, stage=stage, feedforward=(name == "pi"))
 
 
 @dataclass(frozen=True)
@@ -272,8 +291,16 @@ def make_thesis_controller(
         return DDobcCore(model, eye, eye, list(cfg.feedback_poles), list(cfg.observer_poles), "pinv")
     if name == "idobc":
         return IDobcCore(
-            model, eye, eye, list(cfg.feedback_poles), list(cfg.uio_rates), cfg.svf_pole, cfg.estimator,
-            cfg.rls_forgetting, cfg.lms_mu, "pinv",
+            model,
+            eye,
+            eye,
+            list(cfg.feedback_poles),
+            list(cfg.uio_rates),
+            cfg.svf_pole,
+            cfg.estimator,
+            cfg.rls_forgetting,
+            cfg.lms_mu,
+            "pinv",
         )
     if name == "dopc":
         return DopcCore(model, eye, cfg.dopc_q_over_r, cfg.dopc_mu)

@@ -1,0 +1,74 @@
+"""Bus-level tests on python-can's virtual bus: the two services close the loop through the DBC."""
+
+import threading
+import time
+
+import can
+import pytest
+
+from plant_emulator.scenario import load_scenario
+from plant_emulator.service import EmulatorConfig, EmulatorCore
+from tcc_tools.runner import RunSpec, run_closed_loop
+from tcu.controllers.slip import CONTROLLERS
+from tcu.scheduler import RealtimeScheduler
+from tcu.service import TccState, TcuConfig, TcuCore
+
+
+@pytest.mark.parametrize("level", [0.0, 10.0])
+@pytest.mark.parametrize("controller", CONTROLLERS)
+def test_thesis_scenario_holds_slip_without_lockup(controller, level):
+    m = run_closed_loop(RunSpec(controller=controller, level_pct=level, seed=1)).metrics
+    print(
+        f"{controller} {level:g} %: rms {m['rms_error_rpm']:.2f} RPM, tracking {m['tracking_rms_rpm']:.2f} RPM, "
+        f"min slip {m['min_slip_rpm']:.1f} RPM, isolation {m['isolation_ratio']:.3f}"
+    )
+    assert m["engaged_at_s"] < 4.5
+    assert m["lockup_events"] == 0
+    assert m["coupled_time_s"] == 0.0
+    assert m["tracking_rms_rpm"] < 6.0
+    assert m["failsafe_entries"] == 0 and not m["rejected_frames"]
+
+
+def test_same_seed_gives_a_byte_identical_trace(tmp_path):
+    paths = []
+    for i, seed in enumerate((3, 3, 4)):
+        p = tmp_path / f"run{i}.log"
+        run_closed_loop(RunSpec(controller="idobc", level_pct=25, seed=seed, duration=5.0), trace=p)
+        paths.append(p.read_bytes())
+    assert len(paths[0]) > 100_000
+    assert paths[0] == paths[1]
+    assert paths[0] != paths[2]
+
+
+def test_realtime_services_reach_slip_and_exchange_frames(contract):
+    """Function, never timing: these machines stall, so only counts are asserted."""
+    channel = f"rt-smoke-{time.monotonic_ns()}"
+    tcu_bus = can.Bus(interface="virtual", channel=channel)
+    emu_bus = can.Bus(interface="virtual", channel=channel)
+    tcu = TcuCore(TcuConfig(controller="idobc"), contract)
+    emu = EmulatorCore(EmulatorConfig(scenario=load_scenario("cruise", duration=60.0)), contract)
+    t_sched = RealtimeScheduler(tcu_bus, tcu)
+    e_sched = RealtimeScheduler(emu_bus, emu)
+    threads = [threading.Thread(target=s.run, args=(60.0,), daemon=True) for s in (e_sched, t_sched)]
+    for th in threads:
+        th.start()
+    deadline = time.monotonic() + 20.0
+    while time.monotonic() < deadline and not (tcu.state == TccState.SLIP and emu.k > 2500):
+        time.sleep(0.05)
+    for s in (t_sched, e_sched):
+        s.stop.set()
+    for th in threads:
+        th.join(5.0)
+    tcu_bus.shutdown()
+    emu_bus.shutdown()
+    assert tcu.state == TccState.SLIP
+    ticks = tcu.counters.ticks
+    commands = emu.rx.counts
+    received_ok = sum(n for c, n in commands.items() if c.accepted)
+    # every TCU tick sent one command; the emulator received them (a few may still be in flight)
+    assert received_ok >= ticks - 5
+    assert tcu.rx.state("SPEED_SENSORS").values  # and sensor frames came the other way
+    print(
+        f"realtime smoke: TCU {ticks} ticks, {t_sched.stats.missed} missed; emulator {emu.k} ticks, "
+        f"{e_sched.stats.missed} missed; step median {t_sched.stats.median_us():.0f} us"
+    )

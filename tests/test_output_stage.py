@@ -1,0 +1,50 @@
+import math
+
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from tcu.controllers.output_stage import OutputStage
+from tcu.controllers.slip import make_slip_controller
+from tcu.faults import Fault
+from tcu.params import ClutchParams
+
+ANY_FLOAT = st.floats(allow_nan=True, allow_infinity=True, width=64)
+
+
+@settings(max_examples=1000, deadline=None)
+@given(requests=st.lists(ANY_FLOAT, min_size=100, max_size=100), dts=st.lists(ANY_FLOAT, min_size=1, max_size=5))
+def test_output_never_out_of_range_or_nan(requests, dts):
+    """1000 examples x 100 requests = 1e5 hypothesis-generated inputs, NaN, inf and huge included."""
+    stage = OutputStage(ClutchParams())
+    for i, req in enumerate(requests):
+        out = stage.step(req, dts[i % len(dts)])
+        assert math.isfinite(out.pressure)
+        assert 0.0 <= out.pressure <= stage.p_max
+        assert out.applied_torque >= 0.0
+        if not math.isfinite(req):
+            assert out.pressure == 0.0 and out.nonfinite
+
+
+def test_rate_limit_and_saturation_sign():
+    stage = OutputStage(ClutchParams(), rate_limit=100e5)
+    out = stage.step(1e6, 1e-3)
+    assert out.pressure == 0.1e5 and out.saturation == 1  # 100 bar/s x 1 ms
+    stage.reset(3e5)
+    out = stage.step(-50.0, 1e-3)
+    assert out.saturation == -1 and out.pressure == 2.9e5
+
+
+def test_inverse_of_2_5():
+    c = ClutchParams()
+    stage = OutputStage(c)
+    p = stage.torque_to_pressure(72.0)
+    assert c.torque_per_newton * (c.piston_area * p - c.spring_force) == 72.0 or math.isclose(
+        c.torque_per_newton * (c.piston_area * p - c.spring_force), 72.0
+    )
+
+
+def test_nan_measurement_gives_safe_output_and_fault_flag():
+    ctrl = make_slip_controller("idobc")
+    ctrl.reset(157.0, 152.0, 1.5e5, 40.0)
+    rec = ctrl.step(float("nan"), 152.0, 5.0, 40.0, 1e-3)
+    assert rec.pressure == 0.0 and rec.faults & Fault.CONTROLLER_NONFINITE

@@ -1,0 +1,125 @@
+"""The TCU core fed synthetic frames (no bus, no threads): state machine, fail-safe, recovery."""
+
+import itertools
+import math
+
+import can
+import pytest
+
+from tcu.codec import Transmitter
+from tcu.faults import Fault
+from tcu.service import TccState, TcuConfig, TcuCore
+
+
+class Feeder:
+    def __init__(self, contract):
+        self.tx = Transmitter(contract, ["SPEED_SENSORS", "ENGINE_TORQUE", "TESTER_REQUEST"])
+
+    def frames(self, pump=1500.0, turbine=1450.0, enable=1.0, target=50.0, torque=True):
+        out = [
+            self.tx.frame(
+                "SPEED_SENSORS",
+                {"PumpSpeed": pump, "TurbineSpeed": turbine, "PumpSpeedValid": 1.0, "TurbineSpeedValid": 1.0},
+            )
+        ]
+        if torque:
+            out.append(self.tx.frame("ENGINE_TORQUE", {"EngineTorque": 60.0, "EngineTorqueValid": 1.0}))
+        out.append(self.tx.frame("TESTER_REQUEST", {"SlipControlEnable": enable, "SlipTargetRequest": target}))
+        return out
+
+
+def run(core, feeder, seconds, t0=0.0, **kw):
+    sent = []
+    for k in range(round(seconds / 1e-3)):
+        now = t0 + k * 1e-3
+        for f in feeder.frames(**kw):
+            core.on_frame(f, now)
+        sent.extend((now, m) for m in core.tick(now))
+    return sent
+
+
+def pressures(sent, contract):
+    spec = contract.spec("TCC_COMMAND")
+    return [(t, spec.message.decode(m.data)["ClutchPressureCmd"]) for t, m in sent if m.arbitration_id == spec.frame_id]
+
+
+def test_open_engaging_slip_and_release(contract):
+    core = TcuCore(TcuConfig(controller="pi"), contract)
+    feeder = Feeder(contract)
+    run(core, feeder, 0.05, enable=0.0)
+    assert core.state == TccState.OPEN and core.pressure == 0.0
+    run(core, feeder, 0.3, t0=0.05, pump=1500, turbine=1200)  # 300 RPM slip: ramping
+    assert core.state == TccState.ENGAGING and core.pressure > 0.5e5
+    for i in range(100):  # the clutch pulls the speeds together (2.4 RPM per ms, plausible)
+        run(core, feeder, 0.001, t0=0.35 + i * 1e-3, pump=1500, turbine=1200 + 2.4 * (i + 1))
+    assert core.state == TccState.SLIP
+    sent = run(core, feeder, 0.2, t0=0.45, pump=1500, turbine=1440, enable=0.0)
+    assert core.state == TccState.OPEN and core.pressure == 0.0
+    p = [v for _t, v in pressures(sent, contract)]
+    assert max(abs(a - b) for a, b in itertools.pairwise(p)) <= 60e5 * 1e-3 / 1e3 + 0.1  # ramp, no step (kPa)
+
+
+def test_sensor_stop_reaches_zero_pressure_within_80ms_and_recovers_without_step(contract):
+    core = TcuCore(TcuConfig(controller="idobc", always_enabled=True, slip_target=50 * math.pi / 30), contract)
+    feeder = Feeder(contract)
+    run(core, feeder, 0.3, pump=1500, turbine=1450)
+    assert core.state == TccState.SLIP and core.pressure > 0
+    # sensors stop: only torque + tester frames arrive
+    t_loss = 0.3
+    zero_at = None
+    for k in range(200):
+        now = t_loss + k * 1e-3
+        for f in feeder.frames()[1:]:
+            core.on_frame(f, now)
+        core.tick(now)
+        if zero_at is None and core.pressure == 0.0:
+            zero_at = now
+    assert core.state == TccState.FAIL_SAFE and core.faults & Fault.SENSOR_INVALID
+    reaction_ms = (zero_at - t_loss) * 1e3
+    print(f"sensor loss to zero pressure: {reaction_ms:.0f} ms")
+    assert reaction_ms <= 80
+    sent = run(core, feeder, 0.5, t0=0.5, pump=1500, turbine=1450)
+    p = [v for _t, v in pressures(sent, contract)]
+    assert core.state == TccState.SLIP
+    assert max(abs(a - b) for a, b in itertools.pairwise(p)) < 20.0  # kPa per ms: a ramp, never a step
+    assert core.counters.failsafe_entries == 1
+
+
+def test_implausible_speeds_are_held_then_latched(contract):
+    core = TcuCore(TcuConfig(controller="pi", always_enabled=True), contract)
+    feeder = Feeder(contract)
+    run(core, feeder, 0.2)
+    before = core.omega_p
+    run(core, feeder, 0.001, t0=0.2, pump=3000)  # one tooth-count glitch: a 1500 RPM jump in 1 ms
+    assert core.omega_p == before and core.counters.implausible_samples == 1
+    assert core.state != TccState.FAIL_SAFE
+    run(core, feeder, 0.005, t0=0.201, pump=1400, turbine=1700)  # turbine 300 RPM faster than pump
+    assert core.faults & Fault.IMPLAUSIBLE_SENSOR and core.state == TccState.FAIL_SAFE
+
+
+def test_foreign_command_frame_is_flagged(contract):
+    core = TcuCore(TcuConfig(), contract)
+    forged = Transmitter(contract, ["TCC_COMMAND"]).frame("TCC_COMMAND", {"ClutchPressureCmd": 1500.0})
+    core.on_frame(forged, 0.0)
+    core.tick(0.0)
+    assert core.faults & Fault.FOREIGN_COMMAND and core.counters.foreign_commands == 1
+
+
+def test_error_frames_drive_the_safe_state(contract):
+    core = TcuCore(TcuConfig(controller="pi", always_enabled=True), contract)
+    feeder = Feeder(contract)
+    run(core, feeder, 0.3)
+    assert core.state == TccState.SLIP
+    core.on_frame(can.Message(is_error_frame=True), 0.3)
+    core.tick(0.3)
+    assert core.state == TccState.FAIL_SAFE and core.faults & Fault.BUS_ERROR
+
+
+def test_status_frame_reports_state_controller_and_counters(contract):
+    core = TcuCore(TcuConfig(controller="ddobc", always_enabled=True), contract)
+    sent = run(core, Feeder(contract), 0.3)
+    st = contract.spec("TCU_STATUS")
+    last = [m for _t, m in sent if m.arbitration_id == st.frame_id][-1]
+    v = st.message.decode(last.data, decode_choices=False)
+    assert v["TccState"] == TccState.SLIP and v["ActiveController"] == 2
+    assert v["MeasuredSlip"] == pytest.approx(50.0, abs=0.5)

@@ -1,0 +1,109 @@
+#!/usr/bin/env python3
+"""Benchmarks: controller step cost (physical form), codec cost, and the lockstep realtime factor.
+
+    python tools/bench.py [--json] [--steps N]
+
+Every figure is measured in this run (median and p99 of per-call wall time via perf_counter_ns).
+These machines stall at random; p99 shows it, the median is robust to it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import random
+import statistics
+import sys
+import time
+
+
+def percentiles(samples_ns: list[int]) -> dict[str, float]:
+    s = sorted(samples_ns)
+    return {"median": statistics.median(s) / 1e3, "p99": s[min(len(s) - 1, int(0.99 * len(s)))] / 1e3}
+
+
+def bench_controllers(steps: int) -> dict[str, dict[str, float]]:
+    from tcu.controllers.slip import CONTROLLERS, make_slip_controller
+
+    out = {}
+    rng = random.Random(0)
+    rpm = 2 * math.pi / 60
+    for name in CONTROLLERS:
+        ctrl = make_slip_controller(name)
+        ctrl.reset(1550 * rpm, 1500 * rpm, 1.2e5, 45.0)
+        samples = []
+        for k in range(steps):
+            wp = (1550 + 10 * math.sin(k * 0.3) + rng.gauss(0, 1)) * rpm
+            wt = (1500 + rng.gauss(0, 0.5)) * rpm
+            t0 = time.perf_counter_ns()
+            ctrl.step(wp, wt, 50 * rpm, 45.0, 1e-3)
+            samples.append(time.perf_counter_ns() - t0)
+        out[name] = percentiles(samples[steps // 10 :])
+    return out
+
+
+def bench_codec(n: int) -> dict[str, dict[str, float]]:
+    from tcu.codec import Contract, Receiver, Transmitter
+
+    c = Contract()
+    tx = Transmitter(c, ["SPEED_SENSORS"])
+    rx = Receiver(c, "TCU")
+    enc, dec = [], []
+    for i in range(n):
+        t0 = time.perf_counter_ns()
+        f = tx.frame("SPEED_SENSORS", {"PumpSpeed": 1500.0 + (i % 7), "TurbineSpeed": 1450.0})
+        t1 = time.perf_counter_ns()
+        rx.receive(f, i * 1e-3)
+        t2 = time.perf_counter_ns()
+        enc.append(t1 - t0)
+        dec.append(t2 - t1)
+    return {"encode_with_e2e": percentiles(enc), "receive_classify_decode": percentiles(dec)}
+
+
+def bench_lockstep(repeats: int) -> dict[str, float]:
+    from tcc_tools.runner import RunSpec, run_closed_loop
+
+    factors, ticks = [], []
+    for _ in range(repeats):
+        m = run_closed_loop(RunSpec(controller="idobc", level_pct=25.0, seed=0)).metrics
+        factors.append(m["realtime_factor"])
+        ticks.append(m["tick_us_median"])
+    return {
+        "realtime_factor": statistics.median(factors),
+        "tcu_tick_us_median": statistics.median(ticks),
+        "runs": repeats,
+    }
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--steps", type=int, default=20000)
+    p.add_argument("--repeats", type=int, default=3)
+    args = p.parse_args()
+    result = {
+        "step_us": bench_controllers(args.steps),
+        "codec_us": bench_codec(args.steps),
+    }
+    lock = bench_lockstep(args.repeats)
+    result["realtime_factor"] = lock["realtime_factor"]
+    result["lockstep"] = lock
+    result["python"] = sys.version.split()[0]
+    if args.json:
+        print(json.dumps(result, indent=None))
+    else:
+        print("controller step (physical form), us:")
+        for k, v in result["step_us"].items():
+            print(f"  {k:<6} median {v['median']:6.1f}   p99 {v['p99']:6.1f}")
+        for k, v in result["codec_us"].items():
+            print(f"  {k:<24} median {v['median']:6.1f}   p99 {v['p99']:6.1f}")
+        print(
+            f"thesis scenario, I-DOBC, lockstep on the virtual bus: realtime factor {lock['realtime_factor']:.1f} "
+            f"(median of {lock['runs']}), TCU tick median {lock['tcu_tick_us_median']:.1f} us"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
