@@ -83,6 +83,7 @@ class EmulatorCore:
         self.command_timeouts = 0
         self._timed_out = False
         self._last_request: tuple[float, float] | None = None
+        self._tester_sent = -(10**9)
 
     @property
     def finished(self) -> bool:
@@ -130,8 +131,12 @@ class EmulatorCore:
             frames.append(self.tx.frame("ENGINE_TORQUE", {"EngineTorqueValid": 1.0, "EngineTorque": broadcast}, now))
         if cfg.play_tester:
             request = (1.0 if sc.slip_control(t_sim) > 0.5 else 0.0, sc.slip_target(t_sim))
-            if k % self._tester_every == 0 or request != self._last_request:
+            last = self._last_request
+            # cyclic, plus on change: at once for the enable bit, at most every 10 ms for the target
+            changed = last is None or request[0] != last[0] or (request[1] != last[1] and k - self._tester_sent >= 10)
+            if k % self._tester_every == 0 or changed:
                 self._last_request = request
+                self._tester_sent = k
                 frames.append(
                     self.tester_tx.frame(
                         "TESTER_REQUEST", {"SlipControlEnable": request[0], "SlipTargetRequest": request[1]}, now

@@ -5,11 +5,14 @@ Phase: from 1 s after the TCU first reports SLIP to the end of the record.  Defi
 * ``lockup_events`` -- entries into true slip < 5 RPM; ``lockup_time_s`` -- time spent there;
 * ``coupled_time_s`` -- time with true slip > 100 RPM (the converter runs away from slip control);
 * ``rms_error_rpm`` / ``max_abs_error_rpm`` -- of true slip minus the requested target;
-* ``tracking_rms_rpm`` -- the same error through a 5 Hz first-order low-pass: tracking without the
-  firing ripple that slip mode is meant to absorb in the converter;
+* ``tracking_rms_rpm`` -- the same error through a 5 Hz first-order low-pass (started at engagement):
+  tracking without the firing ripple that slip mode is meant to absorb in the converter;
 * ``isolation_ratio`` -- RMS of turbine speed minus its 5 Hz low-pass over the same for pump speed: how
   much of the engine ripple reaches the driveline (1 = none absorbed, locked clutch);
-* ``min_slip_rpm``, ``pressure_max_kpa`` (commanded, whole run).
+* ``min_slip_rpm``, ``pressure_max_kpa`` (commanded, whole record).
+
+:class:`SlipMetrics` is a one-pass accumulator with constant memory, so ``tcc-trace inspect`` streams
+10^6-frame logs through it; :func:`slip_metrics` feeds recorded arrays through the same code.
 """
 
 from __future__ import annotations
@@ -31,70 +34,125 @@ def lowpass(x: np.ndarray, t: np.ndarray, hz: float = LOWPASS_HZ) -> np.ndarray:
     if len(x) == 0:
         return x
     y = np.empty_like(x)
-    w = 2.0 * math.pi * hz
-    acc = x[0]
-    y[0] = acc
-    dts = np.diff(t, prepend=t[0])
-    for i in range(1, len(x)):
-        a = math.exp(-w * max(dts[i], 0.0))
-        acc = a * acc + (1.0 - a) * x[i]
-        y[i] = acc
+    f = _Lowpass(hz)
+    for i in range(len(x)):
+        y[i] = f.step(float(x[i]), float(t[i]))
     return y
 
 
-def _rms(x: np.ndarray) -> float:
-    return float(np.sqrt(np.mean(x * x))) if len(x) else math.nan
+class _Lowpass:
+    __slots__ = ("t", "w", "y")
+
+    def __init__(self, hz: float) -> None:
+        self.w = 2.0 * math.pi * hz
+        self.y = math.nan
+        self.t = math.nan
+
+    def step(self, x: float, t: float) -> float:
+        if self.y != self.y:  # first sample
+            self.y, self.t = x, t
+            return x
+        a = math.exp(-self.w * max(t - self.t, 0.0))
+        self.y = a * self.y + (1.0 - a) * x
+        self.t = t
+        return self.y
+
+
+class SlipMetrics:
+    """One-pass accumulator of the metric set; ``add`` one sample (RPM, kPa, s) at a time."""
+
+    def __init__(self) -> None:
+        self.engaged_at = math.nan
+        self.pressure_max = -math.inf
+        self._err_lp = _Lowpass(LOWPASS_HZ)
+        self._wp_lp = _Lowpass(LOWPASS_HZ)
+        self._wt_lp = _Lowpass(LOWPASS_HZ)
+        self._last_t = math.nan
+        self._n = 0
+        self._sq = 0.0
+        self._sq_lp = 0.0
+        self._max_abs = 0.0
+        self._min_slip = math.inf
+        self._entries = 0
+        self._low_prev = False
+        self._lock_time = 0.0
+        self._coupled_time = 0.0
+        self._rip_p = 0.0
+        self._rip_t = 0.0
+
+    def add(self, t: float, pump: float, turbine: float, target: float, mode: float, pressure: float) -> None:
+        dt = 0.0 if self._last_t != self._last_t else t - self._last_t
+        self._last_t = t
+        if pressure == pressure:
+            self.pressure_max = max(self.pressure_max, pressure)
+        wp_lp = self._wp_lp.step(pump, t)
+        wt_lp = self._wt_lp.step(turbine, t)
+        if self.engaged_at != self.engaged_at:
+            if mode != SLIP_MODE:
+                return
+            self.engaged_at = t
+        slip = pump - turbine
+        err = slip - target
+        err_lp = self._err_lp.step(err, t)
+        if t < self.engaged_at + SETTLE_S:
+            return
+        self._n += 1
+        self._sq += err * err
+        self._sq_lp += err_lp * err_lp
+        self._max_abs = max(self._max_abs, abs(err))
+        self._min_slip = min(self._min_slip, slip)
+        low = slip < LOCKUP_RPM
+        if low and (self._n == 1 or not self._low_prev):
+            self._entries += 1
+        self._low_prev = low
+        if self._n > 1:
+            if low:
+                self._lock_time += dt
+            if slip > COUPLED_RPM:
+                self._coupled_time += dt
+        self._rip_p += (pump - wp_lp) ** 2
+        self._rip_t += (turbine - wt_lp) ** 2
+
+    def result(self) -> dict[str, Any]:
+        out: dict[str, Any] = {
+            "engaged_at_s": self.engaged_at,
+            "pressure_max_kpa": self.pressure_max if self.pressure_max > -math.inf else math.nan,
+        }
+        n = self._n
+        if n == 0:
+            out.update(
+                dict.fromkeys(
+                    (
+                        "lockup_events",
+                        "lockup_time_s",
+                        "coupled_time_s",
+                        "rms_error_rpm",
+                        "max_abs_error_rpm",
+                        "tracking_rms_rpm",
+                        "isolation_ratio",
+                        "min_slip_rpm",
+                    ),
+                    math.nan,
+                )
+            )
+            return out
+        out.update(
+            lockup_events=self._entries,
+            lockup_time_s=self._lock_time,
+            coupled_time_s=self._coupled_time,
+            rms_error_rpm=math.sqrt(self._sq / n),
+            max_abs_error_rpm=self._max_abs,
+            tracking_rms_rpm=math.sqrt(self._sq_lp / n),
+            isolation_ratio=math.sqrt(self._rip_t / self._rip_p) if self._rip_p > 0 else math.nan,
+            min_slip_rpm=self._min_slip,
+        )
+        return out
 
 
 def slip_metrics(data: dict[str, np.ndarray]) -> dict[str, Any]:
-    """Metric set from recorder arrays (RPM, s)."""
-    t = data["t"]
-    slip = data["pump_rpm"] - data["turbine_rpm"]
-    target = data["target_rpm"]
-    engaged = np.flatnonzero(data["mode"] == SLIP_MODE)
-    out: dict[str, Any] = {"engaged_at_s": math.nan}
-    nan_metrics = dict.fromkeys(
-        (
-            "lockup_events",
-            "lockup_time_s",
-            "coupled_time_s",
-            "rms_error_rpm",
-            "max_abs_error_rpm",
-            "tracking_rms_rpm",
-            "isolation_ratio",
-            "min_slip_rpm",
-        ),
-        math.nan,
-    )
-    out["pressure_max_kpa"] = float(np.nanmax(data["pressure_cmd_kpa"])) if len(t) else math.nan
-    if len(engaged) == 0 or len(t) < 2:
-        out.update(nan_metrics)
-        return out
-    t_engage = float(t[engaged[0]])
-    out["engaged_at_s"] = t_engage
-    phase = t >= t_engage + SETTLE_S
-    if not np.any(phase):
-        out.update(nan_metrics)
-        return out
-    dt = np.diff(t, append=t[-1] + (t[-1] - t[-2]))
-    err = slip - target
-    from_engage = t >= t_engage
-    err_lp = np.full_like(err, np.nan)
-    err_lp[from_engage] = lowpass(err[from_engage], t[from_engage])
-    low = slip < LOCKUP_RPM
-    ph_low = low[phase]
-    entries = int(ph_low[0]) + int(np.sum(ph_low[1:] & ~ph_low[:-1]))
-    wp, wt = data["pump_rpm"], data["turbine_rpm"]
-    ripple_p = (wp - lowpass(wp, t))[phase]
-    ripple_t = (wt - lowpass(wt, t))[phase]
-    out.update(
-        lockup_events=entries,
-        lockup_time_s=float(np.sum(dt[phase][ph_low])),
-        coupled_time_s=float(np.sum(dt[phase][slip[phase] > COUPLED_RPM])),
-        rms_error_rpm=_rms(err[phase]),
-        max_abs_error_rpm=float(np.max(np.abs(err[phase]))),
-        tracking_rms_rpm=_rms(err_lp[phase]),
-        isolation_ratio=_rms(ripple_t) / _rms(ripple_p) if _rms(ripple_p) > 0 else math.nan,
-        min_slip_rpm=float(np.min(slip[phase])),
-    )
-    return out
+    """Metric set from recorder arrays (RPM, kPa, s)."""
+    acc = SlipMetrics()
+    cols = [data[k].tolist() for k in ("t", "pump_rpm", "turbine_rpm", "target_rpm", "mode", "pressure_cmd_kpa")]
+    for row in zip(*cols, strict=True):
+        acc.add(*row)
+    return acc.result()

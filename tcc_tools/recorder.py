@@ -35,11 +35,15 @@ COLUMNS = (
 
 @dataclass
 class Recorder:
-    """Rows of the signals above; ``source`` says whether slip comes from truth or measured speeds."""
+    """Rows of the signals above, one per truth sample (per sensor sample when there is no truth:
+    ``has_truth`` says which).  ``max_rows`` bounds memory for long logs: when reached, every other row
+    is dropped and only rows at least twice as far apart are kept from then on."""
 
     contract: Contract
     rows: list[tuple[float, ...]] = field(default_factory=list)
     has_truth: bool = False
+    keep_rows: bool = True
+    max_rows: int = 0
 
     def __post_init__(self) -> None:
         self._latest = dict.fromkeys(COLUMNS, float("nan"))
@@ -68,19 +72,26 @@ class Recorder:
             "TCU_STATUS": (("EstDisturbance", "est_disturbance_nm"),),
         }
         self._by_id = {self._ids[n]: m for n, m in self._map.items() if n in self._ids}
+        self._min_spacing = 0.0
+        self._last_kept = -float("inf")
 
-    def feed(self, msg: can.Message) -> None:
-        """Take one frame; frames that do not decode are skipped (inspect counts them separately)."""
-        if msg.is_error_frame or msg.is_remote_frame:
-            return
+    @property
+    def latest(self) -> dict[str, float]:
+        return self._latest
+
+    def feed(self, msg: can.Message) -> bool:
+        """Take one frame; True when it completed a sample.  Frames that do not decode are skipped
+        (``tcc-trace inspect`` counts them through the codec)."""
+        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+            return False
         fid = msg.arbitration_id
         mapping = self._by_id.get(fid)
         if mapping is None:
-            return
+            return False
         try:
             values = self._decoders[fid].decode(bytes(msg.data), decode_choices=False)
         except Exception:
-            return
+            return False
         latest = self._latest
         for sig, col in mapping:
             v = values.get(sig)
@@ -89,11 +100,20 @@ class Recorder:
         if fid == self._truth_id:
             self.has_truth = True
         if fid == self._truth_id or (fid == self._sensor_id and not self.has_truth):
-            latest["t"] = float(msg.timestamp)
+            t = float(msg.timestamp)
+            latest["t"] = t
             if not self.has_truth:
                 latest["pump_rpm"] = latest["meas_pump_rpm"]
                 latest["turbine_rpm"] = latest["meas_turbine_rpm"]
-            self.rows.append(tuple(latest[c] for c in COLUMNS))
+            if self.keep_rows and t - self._last_kept >= self._min_spacing:
+                self.rows.append(tuple(latest[c] for c in COLUMNS))
+                self._last_kept = t
+                if self.max_rows and len(self.rows) >= self.max_rows:
+                    self.rows = self.rows[::2]
+                    span = self.rows[-1][0] - self.rows[0][0]
+                    self._min_spacing = 2.0 * span / max(len(self.rows) - 1, 1)
+            return True
+        return False
 
     def arrays(self) -> dict[str, np.ndarray]:
         data = np.array(self.rows, dtype=float) if self.rows else np.zeros((0, len(COLUMNS)))

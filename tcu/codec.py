@@ -281,12 +281,14 @@ class Receiver:
     Never raises on a frame.  ``counts`` holds how many frames got each classification.
     """
 
-    def __init__(self, contract: Contract, node: str, policy: ValidityPolicy | None = None) -> None:
+    def __init__(self, contract: Contract, node: str | None, policy: ValidityPolicy | None = None) -> None:
+        """``node=None`` is a bus monitor: it checks every message of the DBC and sends nothing."""
         self.contract = contract
         self.node = node
         self.policy = policy or ValidityPolicy()
-        self.rx: dict[int, RxState] = {fid: RxState(contract.by_id[fid]) for fid in contract.rx_ids(node)}
-        self.own_tx = contract.tx_ids(node)
+        ids = set(contract.by_id) if node is None else contract.rx_ids(node)
+        self.rx: dict[int, RxState] = {fid: RxState(contract.by_id[fid]) for fid in ids}
+        self.own_tx = set() if node is None else contract.tx_ids(node)
         self.counts: dict[Classification, int] = dict.fromkeys(Classification, 0)
 
     def reset(self) -> None:

@@ -76,11 +76,55 @@ def bench_lockstep(repeats: int) -> dict[str, float]:
     }
 
 
+def bench_trace(frames: int) -> dict[str, float]:
+    """Write a candump -L log of ``frames`` frames (a closed-loop run repeated with shifted timestamps),
+    then inspect it in a child process; report wall time and the child's peak RSS."""
+    import resource
+    import subprocess
+    import tempfile
+    from pathlib import Path
+
+    import can
+
+    from tcc_tools.runner import RunSpec, run_closed_loop
+    from tcc_tools.trace import read_log
+
+    out: dict[str, float] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        base = Path(tmp) / "base.log"
+        run_closed_loop(RunSpec(controller="idobc", level_pct=25.0, seed=0), trace=base)
+        src = list(read_log(base))
+        span = src[-1].timestamp + 1e-3
+        for n in (frames // 10, frames):
+            log = Path(tmp) / f"big{n}.log"
+            writer = can.CanutilsLogWriter(str(log), channel="vcan0")
+            for k in range(n):
+                m = src[k % len(src)]
+                m.timestamp = (k // len(src)) * span + src[k % len(src)].timestamp % span
+                writer.on_message_received(m)
+            writer.stop()
+            code = (
+                "import resource, sys, time; from tcc_tools.trace import inspect_file; from tcu.codec import Contract;"
+                "t=time.perf_counter(); r=inspect_file(sys.argv[1], Contract());"
+                "print(time.perf_counter()-t, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, r['frames'])"
+            )
+            res = subprocess.run([sys.executable, "-c", code, str(log)], capture_output=True, text=True, check=True)
+            wall, rss_kb, counted = res.stdout.split()
+            assert int(counted) == n
+            out[f"frames_{n}_s"] = float(wall)
+            out[f"frames_{n}_peak_rss_mb"] = int(rss_kb) / 1024
+            out[f"frames_{n}_us_per_frame"] = float(wall) / n * 1e6
+    del resource
+    return out
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--json", action="store_true")
     p.add_argument("--steps", type=int, default=20000)
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--trace-frames", type=int, default=0,
+                   help="also write and inspect a log of this many frames (e.g. 1000000)")
     args = p.parse_args()
     result = {
         "step_us": bench_controllers(args.steps),
@@ -90,6 +134,8 @@ def main() -> int:
     result["realtime_factor"] = lock["realtime_factor"]
     result["lockstep"] = lock
     result["python"] = sys.version.split()[0]
+    if args.trace_frames:
+        result["trace_inspect"] = bench_trace(args.trace_frames)
     if args.json:
         print(json.dumps(result, indent=None))
     else:
