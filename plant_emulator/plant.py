@@ -21,7 +21,7 @@ from plant_emulator.engine import Engine, EngineParams
 from plant_emulator.hydraulics import HydraulicParams, Hydraulics
 from plant_emulator.reluctor import ReluctorParams, ReluctorSensor
 from plant_emulator.torque_converter import ConverterState, TorqueConverter, steady_point
-from tcu.errors import ConfigError
+from tcu.errors import ConfigError, TccError
 from tcu.linear_model import physical_form
 from tcu.params import ClutchParams, DrivelineParams, NominalModel, TorqueConverterParams
 from tcu.units import rpm_to_rad_s
@@ -101,8 +101,19 @@ class PlantTruth:
     measured_turbine: float = 0.0
 
 
+class PlantDivergedError(TccError):
+    """The integration left the model's domain (non-finite state): a modelling limit, reported once."""
+
+
 class Plant:
-    """The emulated driveline (pure object)."""
+    """The emulated driveline (pure object).
+
+    Overrun (turbine faster than pump, e.g. under a large disturbance with the clutch open) would
+    reverse the torus flow, where Hrovat's equations -- written for forward flow, with inlet shock
+    losses -- do not apply.  We hold the flow at >= 0: in overrun the fluid then carries no torque and
+    the clutch and the road load decide; that is cruder than a coast-mode converter model, and the
+    metric set only looks at the slip-control phase, where slip stays positive.
+    """
 
     def __init__(self, config: PlantConfig, nominal: NominalModel | None = None) -> None:
         """``config.model`` is the *true* plant; ``nominal`` (default: the same) defines the slip
@@ -254,11 +265,12 @@ class Plant:
             )
             h6 = h / 6.0
             ws_new = x[2] + h6 * (k1[2] + 2.0 * k2[2] + 2.0 * k3[2] + k4[2])
+            q_new = x[3] + h6 * (k1[3] + 2.0 * k2[3] + 2.0 * k3[3] + k4[3])
             x = (
                 x[0] + h6 * (k1[0] + 2.0 * k2[0] + 2.0 * k3[0] + k4[0]),
                 x[1] + h6 * (k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1]),
                 ws_new if ws_new > 0.0 else 0.0,  # one-way clutch
-                x[3] + h6 * (k1[3] + 2.0 * k2[3] + 2.0 * k3[3] + k4[3]),
+                q_new if q_new > 0.0 else 0.0,  # no reverse torus flow (see the class docstring)
                 x[4] + h6 * (k1[4] + 2.0 * k2[4] + 2.0 * k3[4] + k4[4]),
                 x[5] + h6 * (k1[5] + 2.0 * k2[5] + 2.0 * k3[5] + k4[5]),
             )
@@ -269,6 +281,8 @@ class Plant:
             self.theta_t += 0.5 * h * (wt0 + x[1])
             self.pump_sensor.advance(t0, th_p0, wp0, self.time, self.theta_p, x[0])
             self.turbine_sensor.advance(t0, th_t0, wt0, self.time, self.theta_t, x[1])
+        if not all(math.isfinite(v) for v in x):
+            raise PlantDivergedError(f"the plant model diverged at t = {self.time:.3f} s (state {x})")
         st.omega_p, st.omega_t, st.omega_s, st.q, self.twist, self.omega_v = x
         self._shaft_torque = k_s * self.twist + c_s * (st.omega_t - self.omega_v)
         tc.derivatives((st.omega_p, st.omega_t, st.omega_s, st.q), t_engine + t_dp, self._shaft_torque, pressure, t_ds)

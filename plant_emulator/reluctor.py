@@ -102,9 +102,11 @@ class ReluctorSensor:
             return
         p = self.params
         acc = (omega1 - omega0) / h
+        if not (math.isfinite(theta0) and math.isfinite(theta1)) or theta1 - theta0 > 1e3:
+            return  # a diverged shaft: no edges (the plant reports the divergence)
         while True:
             target = self._next_edge_angle()
-            if target > theta1:
+            if not target <= theta1:
                 break
             dtheta = target - theta0
             if abs(acc) < 1e-9 or omega0 <= 0.0:

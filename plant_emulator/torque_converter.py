@@ -45,9 +45,11 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.optimize
 
+from tcu.converter import FluidModel, SteadyPoint, steady_point
 from tcu.params import ClutchParams, TorqueConverterParams
+
+__all__ = ["ConverterOutputs", "ConverterState", "SteadyPoint", "TorqueConverter", "steady_point"]
 
 
 @dataclass
@@ -106,9 +108,7 @@ class TorqueConverter:
         held = m_full[np.ix_([0, 1, 3], [0, 1, 3])]
         self._inv_free = tuple(tuple(float(v) for v in row) for row in np.linalg.inv(m_full))
         self._inv_held = tuple(tuple(float(v) for v in row) for row in np.linalg.inv(held))
-        self._tan = (math.tan(tc.a_pump), math.tan(tc.a_turbine), math.tan(tc.a_stator))
-        self._tan_in = (math.tan(tc.b_pump), math.tan(tc.b_turbine), math.tan(tc.b_stator))
-        self._sec2_sum = sum(1.0 / math.cos(a) ** 2 for a in (tc.a_pump, tc.a_turbine, tc.a_stator))
+        self.fluid_torques = FluidModel(converter).fluid_torques
         self._rho_s_stator = rho * tc.s_stator
         self.last = ConverterOutputs(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, True)
 
@@ -120,31 +120,6 @@ class TorqueConverter:
         if force <= 0.0:
             return 0.0
         return c.torque_per_newton * force * math.tanh(slip / c.alpha)
-
-    def fluid_torques(self, wp: float, wt: float, ws: float, q: float) -> tuple[float, float, float, float]:
-        """Fluid torques on pump, turbine, stator (N·m) and the flow equation's right side (Pa)."""
-        tc = self.tc
-        rho = tc.rho
-        rp, rt, rs = tc.r_pump, tc.r_turbine, tc.r_stator
-        tp, tt, ts = self._tan
-        v = q / tc.flow_area
-        mp = wp * rp * rp + rp * v * tp  # angular momentum per unit mass leaving each element
-        mt = wt * rt * rt + rt * v * tt
-        ms = ws * rs * rs + rs * v * ts
-        tau_p = -rho * q * (mp - ms)
-        tau_t = -rho * q * (mt - mp)
-        tau_s = -rho * q * (ms - mt)
-        bp, bt, bs = self._tan_in
-        vp = rs * (ws - wp) + v * (ts - bp)
-        vt = rp * (wp - wt) + v * (tp - bt)
-        vs = rt * (wt - ws) + v * (tt - bs)
-        p_loss = 0.5 * rho * (tc.c_shock * (vp * vp + vt * vt + vs * vs) + tc.c_friction * v * v * self._sec2_sum)
-        f_q = (
-            rho * (rp * rp * (wp * wp - wt * wp) + rt * rt * (wt * wt - ws * wt) + rs * rs * (ws * ws - wp * ws))
-            + rho * v * (wp * (rp * tp - rs * ts) + wt * (rt * tt - rp * tp) + ws * (rs * ts - rt * tt))
-            - p_loss
-        )
-        return tau_p, tau_t, tau_s, f_q
 
     def derivatives(
         self,
@@ -220,48 +195,3 @@ class TorqueConverter:
         state.omega_p, state.omega_t, state.omega_s, state.q = x
         # refresh the reported torques at the end state
         f(x, t_engine, t_load, pressure, t_stator)
-
-
-@dataclass(frozen=True)
-class SteadyPoint:
-    """Steady operating point at fixed shaft speeds (a dynamometer test), SI."""
-
-    omega_p: float
-    omega_t: float
-    omega_s: float
-    q: float
-    pump_torque: float
-    turbine_torque: float
-    stator_held: bool
-
-    @property
-    def speed_ratio(self) -> float:
-        return self.omega_t / self.omega_p
-
-    @property
-    def torque_ratio(self) -> float:
-        return self.turbine_torque / self.pump_torque
-
-
-def steady_point(tc: TorqueConverterParams, omega_p: float, omega_t: float) -> SteadyPoint:
-    """Steady flow and torques with both shafts held at the given speeds (clutch open).
-
-    The stator either freewheels at the speed where its fluid torque vanishes, or -- if that speed would
-    be negative -- is held at 0 by the one-way clutch.  The flow then solves ``Q' = 0`` in (2.9).
-    """
-    model = TorqueConverter(tc, ClutchParams(), 1.0, 1.0)
-    v_tan_t, v_tan_s = math.tan(tc.a_turbine), math.tan(tc.a_stator)
-
-    def stator_speed(q: float) -> float:
-        v = q / tc.flow_area
-        free = (omega_t * tc.r_turbine**2 + tc.r_turbine * v * v_tan_t - tc.r_stator * v * v_tan_s) / tc.r_stator**2
-        return max(0.0, free)
-
-    def residual(q: float) -> float:
-        return model.fluid_torques(omega_p, omega_t, stator_speed(q), q)[3]
-
-    q_hi = 1.0
-    q = float(scipy.optimize.brentq(residual, 1e-9, q_hi, xtol=1e-12))
-    ws = stator_speed(q)
-    tau_p, tau_t, _tau_s, _ = model.fluid_torques(omega_p, omega_t, ws, q)
-    return SteadyPoint(omega_p, omega_t, ws, q, -tau_p, tau_t, ws <= 0.0)

@@ -19,6 +19,7 @@ from typing import Any
 
 import can
 
+from plant_emulator.plant import PlantDivergedError
 from plant_emulator.scenario import load_scenario
 from plant_emulator.service import EmulatorConfig, EmulatorCore
 from tcc_tools.metrics import slip_metrics
@@ -119,11 +120,17 @@ def run_closed_loop(
     period = emu.config.tick
     n_ticks = round(emu.config.scenario.duration / period)
     wall0 = time.perf_counter()
+    diverged_at = math.nan
     try:
         for k in range(n_ticks):
             now = k * period
             deliver(emu_bus, emu, now, timestamp=now)
-            frames = emu.tick(now)
+            try:
+                frames = emu.tick(now)
+            except PlantDivergedError:
+                diverged_at = now  # the metrics then cover the run up to here
+                n_ticks = k
+                break
             if emulator_hook is not None:
                 frames = emulator_hook(frames, now)
             send_all(emu_bus, emu, frames, now, listeners)
@@ -157,6 +164,7 @@ def run_closed_loop(
     metrics["tick_us_p99"] = stats.p99_us()
     metrics["realtime_factor"] = (n_ticks * period) / wall if wall > 0 else math.nan
     metrics["failsafe_entries"] = tcu.counters.failsafe_entries
+    metrics["plant_diverged_at_s"] = diverged_at
     metrics["rejected_frames"] = {c.name: n for c, n in tcu.rx.counts.items() if c.rejected and n}
     return RunResult(metrics, data, tcu if keep_nodes else None, emu if keep_nodes else None)
 

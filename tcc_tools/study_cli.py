@@ -110,7 +110,11 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         torque_signal_errors=tuple(_csv_floats(args.torque_signal_errors, "--torque-signal-errors")),
         duration=args.duration,
     )
-    run_sweep(spec, args.out, workers=args.workers, scheduler=args.scheduler, progress=not args.no_progress)
+    command = "tcc-study sweep " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["sweep"] else None
+    rows = run_sweep(
+        spec, args.out, workers=args.workers, scheduler=args.scheduler, progress=not args.no_progress, command=command
+    )
+    print(f"tcc-study: {len(rows)} runs -> {args.out}/results.csv, table.md, thesis-claims.md, figures")
     return 0
 
 

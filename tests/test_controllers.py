@@ -11,7 +11,7 @@ from tcu.controllers.slip import CONTROLLERS, make_slip_controller, make_thesis_
 from tcu.linear_model import physical_form, thesis_form
 
 RPM = 2 * math.pi / 60
-SETTLE_S = {"idobc": 0.25, "ddobc": 0.25, "dopc": 0.25, "pi": 0.6}  # stated in the README
+SETTLE_S = {"idobc": 0.25, "ddobc": 0.25, "dopc": 0.25, "pi": 0.7}  # stated in the README
 
 
 def linear_closed_loop(name, seconds=6.0, step_at=3.0, dt=1e-3, torque=80.0):

@@ -41,8 +41,9 @@ def test_candump_format_from_can_utils_and_measured_speed_fallback(contract, tmp
     tx = Transmitter(contract, ["SPEED_SENSORS"])
     lines = []
     for i in range(50):
-        f = tx.frame("SPEED_SENSORS", {"PumpSpeed": 1500.0, "TurbineSpeed": 1460.0, "PumpSpeedValid": 1,
-                                        "TurbineSpeedValid": 1})
+        f = tx.frame(
+            "SPEED_SENSORS", {"PumpSpeed": 1500.0, "TurbineSpeed": 1460.0, "PumpSpeedValid": 1, "TurbineSpeedValid": 1}
+        )
         data = bytes(f.data)
         if i == 20:
             data = bytes([data[0] ^ 0x01]) + data[1:]  # one corrupted CRC
@@ -88,8 +89,15 @@ def test_memory_stays_flat_with_log_length(contract, run_log, tmp_path):
         tracemalloc.start()
         for k in range(n):
             m = frames[k % len(frames)]
-            insp.feed(can.Message(timestamp=k * 1e-4, arbitration_id=m.arbitration_id, data=m.data,
-                                  is_extended_id=m.is_extended_id, dlc=m.dlc))
+            insp.feed(
+                can.Message(
+                    timestamp=k * 1e-4,
+                    arbitration_id=m.arbitration_id,
+                    data=m.data,
+                    is_extended_id=m.is_extended_id,
+                    dlc=m.dlc,
+                )
+            )
         insp.report()
         p = tracemalloc.get_traced_memory()[1]
         tracemalloc.stop()
@@ -102,13 +110,23 @@ def test_memory_stays_flat_with_log_length(contract, run_log, tmp_path):
 
 def test_cli_inspect_json_and_plot(run_log, tmp_path):
     path, _ = run_log
-    r = subprocess.run([sys.executable, "-m", "tcc_tools.trace_cli", "inspect", str(path), "--json"],
-                       capture_output=True, text=True, check=True)
+    r = subprocess.run(
+        [sys.executable, "-m", "tcc_tools.trace_cli", "inspect", str(path), "--json"],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     assert json.loads(r.stdout)["frames"] > 20_000
     png = tmp_path / "run.png"
-    subprocess.run([sys.executable, "-m", "tcc_tools.trace_cli", "plot", str(path), "-o", str(png)], check=True,
-                   capture_output=True)
+    subprocess.run(
+        [sys.executable, "-m", "tcc_tools.trace_cli", "plot", str(path), "-o", str(png)],
+        check=True,
+        capture_output=True,
+    )
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 50_000
-    bad = subprocess.run([sys.executable, "-m", "tcc_tools.trace_cli", "inspect", str(tmp_path / "none.log")],
-                         capture_output=True, text=True)
+    bad = subprocess.run(
+        [sys.executable, "-m", "tcc_tools.trace_cli", "inspect", str(tmp_path / "none.log")],
+        capture_output=True,
+        text=True,
+    )
     assert bad.returncode == 2 and "does not exist" in bad.stderr

@@ -123,8 +123,9 @@ def main() -> int:
     p.add_argument("--json", action="store_true")
     p.add_argument("--steps", type=int, default=20000)
     p.add_argument("--repeats", type=int, default=3)
-    p.add_argument("--trace-frames", type=int, default=0,
-                   help="also write and inspect a log of this many frames (e.g. 1000000)")
+    p.add_argument(
+        "--trace-frames", type=int, default=0, help="also write and inspect a log of this many frames (e.g. 1000000)"
+    )
     args = p.parse_args()
     result = {
         "step_us": bench_controllers(args.steps),
@@ -148,6 +149,8 @@ def main() -> int:
             f"thesis scenario, I-DOBC, lockstep on the virtual bus: realtime factor {lock['realtime_factor']:.1f} "
             f"(median of {lock['runs']}), TCU tick median {lock['tcu_tick_us_median']:.1f} us"
         )
+        for k, v in result.get("trace_inspect", {}).items():
+            print(f"trace inspect {k}: {v:.2f}")
     return 0
 
 

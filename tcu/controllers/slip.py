@@ -29,6 +29,7 @@ from tcu.controllers.core import DDobcCore, DopcCore, IDobcCore, PiCore
 from tcu.controllers.design import Cancellation
 from tcu.controllers.estimators import EstimatorKind
 from tcu.controllers.output_stage import OutputStage
+from tcu.converter import CapacityMap
 from tcu.errors import ConfigError
 from tcu.faults import Fault
 from tcu.linear_model import SLIP_ROW, FloatArray, LinearModel, physical_form, thesis_form
@@ -157,7 +158,8 @@ class SlipController:
     core: Core
     model: LinearModel
     stage: OutputStage
-    feedforward: bool
+    feedforward: CapacityMap | None
+    """The PI's calibration: engine torque minus the converter's pump capacity at the measured speeds."""
     _applied: float = 0.0
     _saturation: int = 0
     _slip_gain: float = field(init=False, default=0.0)
@@ -165,8 +167,6 @@ class SlipController:
 
     def __post_init__(self) -> None:
         self._slip_gain = float(-(SLIP_ROW @ self.model.B)[0])
-        self._pump_row = self.model.A[0].copy()
-        self._pump_inertia = float(self.model.inertias[0])
 
     @property
     def code(self) -> int:
@@ -180,21 +180,22 @@ class SlipController:
         y = np.array([omega_p, omega_t])
         u0 = np.array([self._applied])
         if isinstance(self.core, PiCore):
-            self.core.reset(y, u0)
-            ff = self._feedforward(self.core.x, engine_torque)
+            ff = self._feedforward(omega_p, omega_p - omega_t, engine_torque)
             self.core.reset(y, u0, integral_input=np.array([self._applied - ff]))
         else:
             self.core.reset(y, u0)
         self.record = ControlRecord(pressure=self.stage.pressure, applied_torque=self._applied)
 
-    def _feedforward(self, x: FloatArray, engine_torque: float) -> float:
-        """``T_ff = T_engine + J_p (A_1 x + e_1)``: the clutch torque that balances the pump shaft in the
-        nominal model (the nominal fluid torque at Q0 is larger than the true one -- a conservative,
-        slip-increasing error the integrator removes)."""
-        if not (self.feedforward and math.isfinite(engine_torque)):
+    def _feedforward(self, omega_p: float, slip_target: float, engine_torque: float) -> float:
+        """``T_ff = T_engine - T_pump(omega_p, omega_p - s*)``: the clutch torque that balances the pump
+        shaft at the *target* slip, with the converter's capacity from the TCU's calibration map (a
+        production TCU's K-factor table; here computed from the nominal Table 2.1 converter).  Evaluated
+        at the target, not the measured slip: the capacity falls as slip falls, and fed back it would
+        cancel most of the PI's proportional gain (measured: a 1.2 s oscillation reaching 10 RPM).  0
+        without a valid engine torque signal."""
+        if self.feedforward is None or not math.isfinite(engine_torque):
             return 0.0
-        fluid = self._pump_inertia * (float(self._pump_row @ x) + float(self.model.e[0]))
-        return max(engine_torque + fluid, 0.0)
+        return max(engine_torque - self.feedforward.pump_torque(omega_p, omega_p - slip_target), 0.0)
 
     def step(
         self, omega_p: float, omega_t: float, slip_target: float, engine_torque: float, dt: float
@@ -215,7 +216,7 @@ class SlipController:
             )
             request = float(u[0])
             if isinstance(self.core, PiCore):
-                request += self._feedforward(self.core.x, engine_torque)
+                request += self._feedforward(omega_p, slip_target, engine_torque)
             out = self.stage.step(request, dt)
             if out.nonfinite:
                 raise FloatingPointError
@@ -256,7 +257,8 @@ def make_slip_controller(
     model = physical_form(nominal)
     core = physical_core(name, model, cfg)
     stage = OutputStage(nominal.clutch, rate_limit=cfg.rate_limit)
-    return SlipController(name=name, core=core, model=model, stage=stage, feedforward=(name == "pi"))
+    capacity = CapacityMap(nominal.converter) if name == "pi" else None
+    return SlipController(name=name, core=core, model=model, stage=stage, feedforward=capacity)
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,123 @@
+"""Steady-state converter physics shared by the TCU (its calibration map) and the emulator: the fluid
+torques of (2.1)-(2.4) with Hrovat's pressure loss, the steady operating point at fixed shaft speeds,
+and the pump-capacity map a production TCU carries (pump torque = c(SR) omega_p^2).
+
+The equations and the resolutions of the seed are documented in
+:mod:`plant_emulator.torque_converter`; this module holds the algebra once so both sides use it.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+from dataclasses import dataclass
+
+import scipy.optimize
+
+from tcu.params import TorqueConverterParams
+
+
+class FluidModel:
+    """Momentum-flux torques and the flow equation's right-hand side of (2.1)-(2.4)."""
+
+    def __init__(self, tc: TorqueConverterParams) -> None:
+        self.tc = tc
+        self._tan = (math.tan(tc.a_pump), math.tan(tc.a_turbine), math.tan(tc.a_stator))
+        self._tan_in = (math.tan(tc.b_pump), math.tan(tc.b_turbine), math.tan(tc.b_stator))
+        self._sec2_sum = sum(1.0 / math.cos(a) ** 2 for a in (tc.a_pump, tc.a_turbine, tc.a_stator))
+
+    def fluid_torques(self, wp: float, wt: float, ws: float, q: float) -> tuple[float, float, float, float]:
+        """Fluid torques on pump, turbine, stator (N·m) and the flow equation's right side (Pa)."""
+        tc = self.tc
+        rho = tc.rho
+        rp, rt, rs = tc.r_pump, tc.r_turbine, tc.r_stator
+        tp, tt, ts = self._tan
+        v = q / tc.flow_area
+        mp = wp * rp * rp + rp * v * tp  # angular momentum per unit mass leaving each element
+        mt = wt * rt * rt + rt * v * tt
+        ms = ws * rs * rs + rs * v * ts
+        tau_p = -rho * q * (mp - ms)
+        tau_t = -rho * q * (mt - mp)
+        tau_s = -rho * q * (ms - mt)
+        bp, bt, bs = self._tan_in
+        vp = rs * (ws - wp) + v * (ts - bp)
+        vt = rp * (wp - wt) + v * (tp - bt)
+        vs = rt * (wt - ws) + v * (tt - bs)
+        p_loss = 0.5 * rho * (tc.c_shock * (vp * vp + vt * vt + vs * vs) + tc.c_friction * v * v * self._sec2_sum)
+        f_q = (
+            rho * (rp * rp * (wp * wp - wt * wp) + rt * rt * (wt * wt - ws * wt) + rs * rs * (ws * ws - wp * ws))
+            + rho * v * (wp * (rp * tp - rs * ts) + wt * (rt * tt - rp * tp) + ws * (rs * ts - rt * tt))
+            - p_loss
+        )
+        return tau_p, tau_t, tau_s, f_q
+
+
+@dataclass(frozen=True)
+class SteadyPoint:
+    """Steady operating point at fixed shaft speeds (a dynamometer test), SI."""
+
+    omega_p: float
+    omega_t: float
+    omega_s: float
+    q: float
+    pump_torque: float
+    turbine_torque: float
+    stator_held: bool
+
+    @property
+    def speed_ratio(self) -> float:
+        return self.omega_t / self.omega_p
+
+    @property
+    def torque_ratio(self) -> float:
+        return self.turbine_torque / self.pump_torque
+
+
+def steady_point(tc: TorqueConverterParams, omega_p: float, omega_t: float) -> SteadyPoint:
+    """Steady flow and torques with both shafts held at the given speeds (clutch open).
+
+    The stator either freewheels at the speed where its fluid torque vanishes, or -- if that speed would
+    be negative -- is held at 0 by the one-way clutch.  The flow then solves ``Q' = 0`` in (2.9).
+    """
+    model = FluidModel(tc)
+    v_tan_t, v_tan_s = math.tan(tc.a_turbine), math.tan(tc.a_stator)
+
+    def stator_speed(q: float) -> float:
+        v = q / tc.flow_area
+        free = (omega_t * tc.r_turbine**2 + tc.r_turbine * v * v_tan_t - tc.r_stator * v * v_tan_s) / tc.r_stator**2
+        return max(0.0, free)
+
+    def residual(q: float) -> float:
+        return model.fluid_torques(omega_p, omega_t, stator_speed(q), q)[3]
+
+    q = float(scipy.optimize.brentq(residual, 1e-9, 1.0, xtol=1e-12))
+    ws = stator_speed(q)
+    tau_p, tau_t, _tau_s, _ = model.fluid_torques(omega_p, omega_t, ws, q)
+    return SteadyPoint(omega_p, omega_t, ws, q, -tau_p, tau_t, ws <= 0.0)
+
+
+class CapacityMap:
+    """Pump capacity ``T_p = c(SR) omega_p^2`` over speed ratio SR in [0, 0.999], from the nominal
+    converter's steady points: what a production TCU stores as its K-factor calibration
+    (``K = n / sqrt(T)``).  Linear interpolation; 0 torque at SR >= 1."""
+
+    def __init__(self, tc: TorqueConverterParams, points: int = 60) -> None:
+        ref = 1500.0 * math.pi / 30.0
+        srs = [0.999 * (1.0 - (1.0 - i / (points - 1)) ** 2) for i in range(points)]  # dense near coupling
+        self.sr = srs
+        self.coeff = [steady_point(tc, ref, s * ref).pump_torque / ref**2 for s in srs]
+
+    def pump_torque(self, omega_p: float, omega_t: float) -> float:
+        """Fluid torque the pump absorbs at these speeds, N·m."""
+        if omega_p <= 0.0:
+            return 0.0
+        sr = omega_t / omega_p
+        if sr >= 1.0:
+            return 0.0
+        sr = max(sr, 0.0)
+        i = min(max(bisect.bisect_right(self.sr, sr) - 1, 0), len(self.sr) - 2)
+        s0, s1 = self.sr[i], self.sr[i + 1]
+        c = self.coeff[i] + (self.coeff[i + 1] - self.coeff[i]) * min(max((sr - s0) / (s1 - s0), 0.0), 1.0)
+        if sr > self.sr[-1]:
+            c = self.coeff[-1] * (1.0 - sr) / (1.0 - self.sr[-1])
+        return c * omega_p * omega_p
