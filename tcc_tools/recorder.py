@@ -59,6 +59,7 @@ class Recorder:
                 ("TruthPumpSpeed", "pump_rpm"),
                 ("TruthTurbineSpeed", "turbine_rpm"),
                 ("TruthStatorSpeed", "stator_rpm"),
+                ("TruthSimTime", "_sim_ms"),
             ),
             "PLANT_TRUTH_TORQUES": (
                 ("TruthClutchTorque", "clutch_torque_nm"),
@@ -74,6 +75,9 @@ class Recorder:
         self._by_id = {self._ids[n]: m for n, m in self._map.items() if n in self._ids}
         self._min_spacing = 0.0
         self._last_kept = -float("inf")
+        self._latest["_sim_ms"] = float("nan")
+        self._sim_wraps = 0
+        self._sim_prev = -1.0
 
     @property
     def latest(self) -> dict[str, float]:
@@ -101,6 +105,14 @@ class Recorder:
             self.has_truth = True
         if fid == self._truth_id or (fid == self._sensor_id and not self.has_truth):
             t = float(msg.timestamp)
+            if fid == self._truth_id:
+                # the emulator's own clock (ms, modulo 65.536 s): exact in lockstep, where a capture's
+                # wall-clock timestamps are not the simulated time
+                ms = latest["_sim_ms"]
+                if ms < self._sim_prev - 30000.0:
+                    self._sim_wraps += 1
+                self._sim_prev = ms
+                t = (ms + 1.0 + 65536.0 * self._sim_wraps) / 1000.0
             latest["t"] = t
             if not self.has_truth:
                 latest["pump_rpm"] = latest["meas_pump_rpm"]

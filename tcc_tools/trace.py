@@ -161,7 +161,7 @@ class Inspector:
         self.by_kind[k] = self.by_kind.get(k, 0) + 1
         if self._rec.feed(msg):
             r = self._rec.latest
-            self.metrics.add(t, r["pump_rpm"], r["turbine_rpm"], r["target_rpm"], r["mode"], r["pressure_cmd_kpa"])
+            self.metrics.add(r["t"], r["pump_rpm"], r["turbine_rpm"], r["target_rpm"], r["mode"], r["pressure_cmd_kpa"])
 
     def feed_all(self, frames: Iterable[can.Message]) -> None:
         for m in frames:

@@ -13,7 +13,6 @@ import contextlib
 import math
 import signal
 import sys
-import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -75,6 +74,7 @@ def run_node(
     trigger_id: int | None,
     shutdown: Callable[[float], list[can.Message]] | None,
     summary: Callable[[], str],
+    announce: Callable[[float], list[can.Message]] | None = None,
 ) -> int:
     """Run ``node`` on ``bus`` with the scheduler ``args.mode`` asks for; orderly stop on signals."""
     listeners: list[can.Listener] = []
@@ -83,7 +83,9 @@ def run_node(
     if args.mode == "lockstep":
         if trigger_id is None:
             raise ConfigError("lockstep needs a trigger frame")
-        sched: RealtimeScheduler | LockstepScheduler = LockstepScheduler(bus, node, trigger_id, listeners=listeners)
+        sched: RealtimeScheduler | LockstepScheduler = LockstepScheduler(
+            bus, node, trigger_id, listeners=listeners, announce=announce
+        )
     else:
         sched = RealtimeScheduler(bus, node, listeners=listeners)
 
@@ -132,10 +134,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.log:
             check_log_path(args.log)
         bus = open_bus(args.interface, args.channel, args.bitrate)
-        if args.mode == "lockstep":
-            # announce ourselves so a lockstep emulator knows the TCU is listening
-            send_all(bus, core, [core.status_frame(0.0)], 0.0)
-            time.sleep(0.05)
 
         def summary() -> str:
             c = core.counters
@@ -144,7 +142,17 @@ def main(argv: Sequence[str] | None = None) -> int:
                 f"rejected frames {core.rx.rejected_total}, overruns {c.overruns}"
             )
 
-        return run_node("tcu", args, bus, core, contract.spec("SPEED_SENSORS").frame_id, core.shutdown_frames, summary)
+        return run_node(
+            "tcu",
+            args,
+            bus,
+            core,
+            contract.spec("SPEED_SENSORS").frame_id,
+            core.shutdown_frames,
+            summary,
+            # in lockstep, a status frame every 0.2 s tells a waiting emulator that the TCU is listening
+            announce=lambda now: [core.status_frame(now)],
+        )
     except TccError as exc:
         print(f"tcu: error: {exc}", file=sys.stderr)
         return 2

@@ -168,7 +168,11 @@ class RealtimeScheduler:
 
 
 class LockstepScheduler:
-    """Tick ``node`` once per received frame with ID ``trigger_id``; time = ticks x period."""
+    """Tick ``node`` once per received frame with ID ``trigger_id``; time = ticks x period.
+
+    ``announce`` gives frames to repeat every 0.2 s until the first trigger arrives, so that a peer which
+    starts later and waits for us (the lockstep emulator) sees that we are there.
+    """
 
     def __init__(
         self,
@@ -178,6 +182,7 @@ class LockstepScheduler:
         period: float = 1e-3,
         listeners: Iterable[can.Listener] = (),
         idle_timeout: float = 2.0,
+        announce: Callable[[float], list[can.Message]] | None = None,
     ) -> None:
         self.bus = bus
         self.node = node
@@ -185,29 +190,57 @@ class LockstepScheduler:
         self.period = period
         self.listeners = list(listeners)
         self.idle_timeout = idle_timeout
+        self.announce = announce
         self.stop = threading.Event()
         self.stats = TickStats()
         self.sim_time = 0.0
+        self._triggered = False
+
+    def _is_trigger(self, m: can.Message) -> bool:
+        hit = m.arbitration_id == self.trigger_id and not m.is_error_frame
+        self._triggered |= hit
+        return hit
+
+    def _wait_first(self, first_timeout: float) -> bool:
+        deadline = time.monotonic() + first_timeout
+        while not self.stop.is_set() and time.monotonic() < deadline:
+            if self.announce is not None:
+                send_all(self.bus, self.node, self.announce(0.0), 0.0, self.listeners)
+            deliver(
+                self.bus,
+                self.node,
+                0.0,
+                self.listeners,
+                timestamp=0.0,
+                until=self._is_trigger,
+                timeout=min(0.2, max(deadline - time.monotonic(), 0.0)),
+            )
+            if self._triggered:
+                return True
+        return False
 
     def run(self, duration: float | None = None, first_timeout: float = 30.0) -> TickStats:
         k = 0
-        timeout = first_timeout
         while not self.stop.is_set():
             now = k * self.period
             if duration is not None and now >= duration:
                 break
-            got = deliver(
-                self.bus,
-                self.node,
-                now,
-                self.listeners,
-                timestamp=now,
-                until=lambda m: m.arbitration_id == self.trigger_id and not m.is_error_frame,
-                timeout=timeout,
-            )
-            if got == 0:
-                break  # the peer went quiet: lockstep ends
-            timeout = self.idle_timeout
+            self._triggered = False
+            if k == 0:
+                if not self._wait_first(first_timeout):
+                    break
+            else:
+                deliver(
+                    self.bus,
+                    self.node,
+                    now,
+                    self.listeners,
+                    timestamp=now,
+                    until=self._is_trigger,
+                    timeout=self.idle_timeout,
+                )
+                if not self._triggered:
+                    break  # the peer went quiet: lockstep ends
             t0 = time.perf_counter()
             frames = self.node.tick(now)
             self.stats.add(time.perf_counter() - t0)

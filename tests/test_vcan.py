@@ -1,0 +1,154 @@
+"""End-to-end tests on a real SocketCAN vcan0, with can-utils as the independent client.
+
+Run them through the sandbox where the kernel has no CAN:  tools/vcan-sandbox -- python -m pytest -m vcan
+They skip without vcan0, unless TCC_REQUIRE_VCAN=1 (CI), where a missing vcan0 is a failure.
+"""
+
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import can
+import pytest
+
+from tcc_tools.trace import inspect_file, read_log
+
+pytestmark = pytest.mark.vcan
+
+
+def _vcan_up() -> bool:
+    try:
+        s = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
+        s.bind(("vcan0",))
+        s.close()
+        return True
+    except (OSError, AttributeError):
+        return False
+
+
+if not _vcan_up() or shutil.which("candump") is None:
+    if os.environ.get("TCC_REQUIRE_VCAN") == "1":
+        pytest.fail("TCC_REQUIRE_VCAN=1 but vcan0 or can-utils is missing", pytrace=False)
+    pytest.skip("no vcan0 (run through tools/vcan-sandbox) or no can-utils", allow_module_level=True)
+
+BUS = ["--interface", "socketcan", "--channel", "vcan0"]
+
+
+def wait_for_tcu(contract, timeout=120.0):
+    """Block until the TCU sends its first command frame (Python start-up inside UML takes seconds)."""
+    cmd_id = contract.spec("TCC_COMMAND").frame_id
+    with can.Bus(interface="socketcan", channel="vcan0") as bus:
+        t_end = time.monotonic() + timeout
+        while time.monotonic() < t_end:
+            m = bus.recv(timeout=0.5)
+            if m is not None and m.arbitration_id == cmd_id:
+                return
+    raise AssertionError("the TCU did not start")
+
+
+def spawn(module, *args, **kw):
+    return subprocess.Popen(
+        [sys.executable, "-m", module, *BUS, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw
+    )
+
+
+@pytest.fixture(scope="module")
+def lockstep_capture(tmp_path_factory):
+    """tcu and plant-emulator as two processes in lockstep, candump -L recording."""
+    d = tmp_path_factory.mktemp("vcan")
+    log = d / "candump.log"
+    with log.open("w") as fh:
+        dump = subprocess.Popen(["candump", "-L", "vcan0"], stdout=fh)
+        time.sleep(0.3)
+        tcu = spawn("tcu.cli", "--mode", "lockstep", "--controller", "idobc", "-v")
+        emu = spawn("plant_emulator.cli", "--mode", "lockstep", "--scenario", "cruise", "--duration", "4", "-v")
+        t0 = time.monotonic()
+        emu_out = emu.communicate(timeout=600)
+        tcu_out = tcu.communicate(timeout=60)
+        wall = time.monotonic() - t0
+        time.sleep(0.3)
+        dump.send_signal(signal.SIGINT)
+        dump.wait(timeout=10)
+    print(f"vcan lockstep: 4 s simulated in {wall:.1f} s wall\n{emu_out[1]}{tcu_out[1]}")
+    assert emu.returncode == 0, emu_out[1]
+    assert tcu.returncode == 0, tcu_out[1]
+    return log
+
+
+def test_two_processes_hold_slip_over_vcan0(contract, lockstep_capture):
+    report = inspect_file(lockstep_capture, contract)
+    m = report["metrics"]
+    print({k: m[k] for k in ("engaged_at_s", "lockup_events", "tracking_rms_rpm", "min_slip_rpm")})
+    assert report["metrics_source"] == "truth frames"
+    assert m["engaged_at_s"] < 1.5 and m["lockup_events"] == 0 and m["tracking_rms_rpm"] < 6.0
+    assert all(r["crc_failures"] == 0 for r in report["ids"])
+
+
+def test_canplayer_replay_into_a_tcu_then_safe_state(contract, lockstep_capture, tmp_path):
+    keep = {f"{contract.spec(n).frame_id:03X}" for n in ("SPEED_SENSORS", "ENGINE_TORQUE", "TESTER_REQUEST")}
+    lines = [ln for ln in lockstep_capture.read_text().splitlines() if ln.split()[2].split("#")[0] in keep]
+    t0 = float(lines[0].split()[0].strip("()"))
+    # the capture's timestamps are lockstep wall time; canplayer honours timestamps, so re-time every
+    # frame: one SPEED_SENSORS frame per 3 ms -- a third of the simulated pace, because python-can's
+    # receive path inside User-Mode Linux keeps up with ~1 frame/ms at best (measured: at full pace the
+    # TCU's socket dropped ~90 % of the frames) and the sensor timeout is 10 ms
+    speed_id = f"{contract.spec('SPEED_SENSORS').frame_id:03X}"
+    retimed, ms = [], 0
+    for ln in lines:
+        retimed.append(f"({t0 + ms * 3e-3:.6f}) {ln.split(maxsplit=1)[1]}")
+        ms += ln.split()[2].startswith(speed_id + "#")
+    replay = tmp_path / "replay.log"
+    replay.write_text("\n".join(retimed) + "\n")
+    out = tmp_path / "tcu.log"
+    tcu = spawn("tcu.cli", "--controller", "pi", "--log", str(out), "-v")
+    wait_for_tcu(contract)
+    subprocess.run(["canplayer", "-I", str(replay)], check=True, timeout=120)
+    time.sleep(0.5)
+    tcu.send_signal(signal.SIGTERM)
+    _o, err = tcu.communicate(timeout=30)
+    assert tcu.returncode == 0, err
+    cmd = contract.spec("TCC_COMMAND")
+    modes = [
+        (cmd.message.decode(m.data)["TccMode"], cmd.message.decode(m.data)["ClutchPressureCmd"])
+        for m in read_log(out)
+        if m.arbitration_id == cmd.frame_id
+    ]
+    names = [str(mode) for mode, _p in modes]
+    assert "SLIP" in names, "the TCU never followed the replay into slip control"
+    first_slip = names.index("SLIP")
+    after = modes[first_slip:]
+    assert any(str(mode) == "FAIL_SAFE" for mode, _p in after), "no safe state after the replay ended"
+    safe = [p for mode, p in after if str(mode) == "FAIL_SAFE"]
+    assert safe[-1] == 0.0
+    assert str(modes[-1][0]) == "OPEN" and modes[-1][1] == 0.0  # the orderly stop
+
+
+def test_cansend_malformed_and_forged_frames_are_rejected_and_counted(contract):
+    tcu = spawn("tcu.cli", "--no-tester")
+    wait_for_tcu(contract)
+    frames = ["0C8#000070170016", "0C8#0102", "100#00000000", "123#DEADBEEF"]
+    for f in frames:
+        subprocess.run(["cansend", "vcan0", f], check=True)
+        time.sleep(0.05)
+    diag = contract.spec("TCU_DIAG")
+    status = contract.spec("TCU_STATUS")
+    seen = {}
+    with can.Bus(interface="socketcan", channel="vcan0") as bus:
+        t_end = time.monotonic() + 5.0
+        while time.monotonic() < t_end and not ("diag" in seen and "status" in seen):
+            m = bus.recv(timeout=0.5)
+            if m is None:
+                continue
+            if m.arbitration_id == diag.frame_id:
+                seen["diag"] = diag.message.decode(m.data, decode_choices=False)
+            elif m.arbitration_id == status.frame_id and "diag" in seen:
+                seen["status"] = status.message.decode(m.data, decode_choices=False)
+    tcu.send_signal(signal.SIGTERM)
+    tcu.communicate(timeout=30)
+    assert seen["diag"]["RejectedFrames"] == len(frames)
+    assert seen["diag"]["ForeignCommandFrames"] == 1
+    assert int(seen["status"]["FaultFlags"]) & 32  # FOREIGN_COMMAND
