@@ -104,10 +104,12 @@ def run_closed_loop(
     """Run ``spec`` to the end of its scenario; return the metric set (and the recorded arrays)."""
     contract = contract or Contract()
     tcu, emu = build_nodes(spec, contract)
+    injector = fault_set = None
     if spec.faults is not None:
         from tcc_tools.faults import fault_hooks
 
-        emulator_hook, tcu_hook = fault_hooks(spec.faults, spec.seed, contract)
+        injector, fault_set = fault_hooks(spec.faults, spec.seed, contract)
+        emulator_hook, tcu_hook = injector.emulator, injector.tcu
     channel = f"tcc-run-{os.getpid()}-{next(_run_ids)}"
     buses = [can.Bus(interface="virtual", channel=channel, preserve_timestamps=True) for _ in range(2)]
     tcu_bus, emu_bus = buses
@@ -165,8 +167,26 @@ def run_closed_loop(
     metrics["realtime_factor"] = (n_ticks * period) / wall if wall > 0 else math.nan
     metrics["failsafe_entries"] = tcu.counters.failsafe_entries
     metrics["plant_diverged_at_s"] = diverged_at
+    if injector is not None and fault_set is not None:
+        metrics["faults"] = spec.faults
+        metrics["injected_faults"] = dict(injector.injected)
+        entries = tcu.counters.failsafe_entries
+        metrics["false_failsafe_events"] = max(0, entries - 1) if fault_set.failsafe_expected else entries
+        metrics["failsafe_reaction_ms"] = _reaction_ms(data, injector.sensor_stop_at)
+        metrics["frames_received_by_tcu"] = sum(tcu.rx.counts.values())
     metrics["rejected_frames"] = {c.name: n for c, n in tcu.rx.counts.items() if c.rejected and n}
     return RunResult(metrics, data, tcu if keep_nodes else None, emu if keep_nodes else None)
+
+
+def _reaction_ms(data: dict[str, Any], stop_at: float | None) -> float:
+    """Sensor loss to zero commanded pressure, ms (NaN without a sensor stop or without a reaction)."""
+    if stop_at is None:
+        return math.nan
+    t, p = data["t"], data["pressure_cmd_kpa"]
+    after = (t > stop_at) & (p == 0.0)
+    if not after.any():
+        return math.nan
+    return float((t[after][0] - stop_at) * 1e3)
 
 
 def with_overrides(spec: RunSpec, **changes: Any) -> RunSpec:

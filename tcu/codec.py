@@ -252,6 +252,8 @@ class RxState:
 
     spec: MessageSpec
     last_counter: int | None = None
+    candidate: int | None = None
+    """Counter of the last WRONG_SEQUENCE frame: the next frame decides if it was a gap or a stray."""
     last_ok_time: float = -math.inf
     valid: bool = False
     bad_in_row: int = 0
@@ -294,6 +296,7 @@ class Receiver:
     def reset(self) -> None:
         for st in self.rx.values():
             st.last_counter = None
+            st.candidate = None
             st.last_ok_time = -math.inf
             st.valid = False
             st.bad_in_row = st.good_in_row = 0
@@ -353,9 +356,21 @@ class Receiver:
                 delta = (counter - last) % COUNTER_MODULO
                 if delta == 0:
                     return self._bad(st, Classification.REPEATED)
-                if delta > self.policy.max_lost + 1:
-                    st.last_counter = counter  # resynchronise on the new sequence
+                ok_step = 1 <= delta <= self.policy.max_lost + 1
+                cand = st.candidate
+                if (
+                    not ok_step
+                    and cand is not None
+                    and 1 <= (counter - cand) % COUNTER_MODULO <= self.policy.max_lost + 1
+                ):
+                    # the out-of-sequence frame before this one was the sender's real sequence after a
+                    # gap (burst loss): follow it
+                    ok_step, delta = True, 2
+                if not ok_step:
+                    # a replayed or stray frame must not move the reference: remember it as a candidate
+                    st.candidate = counter
                     return self._bad(st, Classification.WRONG_SEQUENCE)
+                st.candidate = None
                 if delta > 1:
                     result = Classification.OK_SOME_LOST
             st.last_counter = counter

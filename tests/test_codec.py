@@ -94,9 +94,14 @@ def test_counter_repeat_skip_and_wrap(contract):
     assert rx.receive(frames[0], 0.001) == Classification.REPEATED
     assert rx.receive(frames[2], 0.002) == Classification.OK_SOME_LOST  # one lost
     assert rx.receive(frames[10], 0.003) == Classification.WRONG_SEQUENCE  # 7 lost
-    for i in range(11, 15):
+    # the next frame continues from 10: it was a gap, the receiver follows the sender
+    assert rx.receive(frames[11], 0.004) == Classification.OK_SOME_LOST
+    for i in range(12, 15):
         assert rx.receive(frames[i], 0.004) == Classification.OK
     assert rx.receive(frames[15], 0.005) == Classification.OK  # 14 -> 0 wrap
+    # a replayed old frame is out of sequence, and the genuine stream after it is still OK
+    assert rx.receive(frames[5], 0.006) == Classification.WRONG_SEQUENCE
+    assert rx.receive(frames[16], 0.007) == Classification.OK
     assert frames[14].data[1] & 0x0F == 14 and frames[15].data[1] & 0x0F == 0
 
 

@@ -1,0 +1,201 @@
+"""Fault injection between the nodes and the bus: named fault sets for ``tcc-study run --faults NAME``.
+
+An :class:`Injector` is a pure, seeded transformation of the frames a node is about to send at time t
+(see :data:`tcc_tools.runner.FrameHook`); it counts what it injected by kind.  The scenario format keeps
+``"faults": [...]`` for the same specs (``{"kind": ..., "start": s, "end": s, ...}``).
+
+Kinds: ``drop`` (random % of the listed messages, plus bursts of consecutive frames), ``sensor_stop``
+(no speed frames in [start, end)), ``corrupt`` (one random bit flipped in a % of the TCU's inputs),
+``replay`` (a speed frame from ``age`` s ago re-sent every ``every`` s), ``forge_command`` (a
+TCC_COMMAND from a foreign node with a wrong CRC), ``flood_zero`` (ID 0x000, 8 bytes, every 0.3 ms),
+``flood_random`` (random IDs outside the DBC with random data, every 0.5 ms), ``error_frames``.
+Not modelled here: delay/jitter and reordering (lockstep delivers each tick's frames in one batch),
+stale values with valid counters, reluctor tooth faults, bus-off -- see the README's fault table.
+"""
+
+from __future__ import annotations
+
+import random
+from collections import Counter, deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import can
+
+from tcu.codec import Contract
+from tcu.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class FaultSet:
+    description: str
+    specs: tuple[dict[str, Any], ...]
+    failsafe_expected: bool = False
+    """Whether the faults should drive the TCU to its safe state (else any entry is a false one)."""
+
+
+FAULT_SETS: dict[str, FaultSet] = {
+    "loss10": FaultSet(
+        "10 % random loss of every emulator frame plus 5-frame bursts every 0.5 s",
+        ({"kind": "drop", "pct": 10.0, "burst": 5, "burst_every": 0.5},),
+    ),
+    "sensor-stop": FaultSet(
+        "speed frames stop from 6.0 s to 7.0 s (then resume: recovery)",
+        ({"kind": "sensor_stop", "start": 6.0, "end": 7.0},),
+        failsafe_expected=True,
+    ),
+    "corrupt": FaultSet(
+        "one bit flipped in 2 % of the frames the TCU subscribes to", ({"kind": "corrupt", "pct": 2.0},)
+    ),
+    "replay": FaultSet(
+        "a speed frame from 200 ms ago re-sent every 50 ms", ({"kind": "replay", "age": 0.2, "every": 0.05},)
+    ),
+    "forge": FaultSet(
+        "a foreign node sends TCC_COMMAND (1500 kPa, wrong CRC) every 10 ms from 5 s",
+        ({"kind": "forge_command", "start": 5.0, "every": 0.01},),
+    ),
+    "flood-zero": FaultSet(
+        "DoS: ID 0x000 every 0.3 ms from 5 s to 7 s", ({"kind": "flood_zero", "start": 5.0, "end": 7.0},)
+    ),
+    "flood-random": FaultSet(
+        "fuzzing: random foreign IDs and data every 0.5 ms from 5 s to 7 s",
+        ({"kind": "flood_random", "start": 5.0, "end": 7.0},),
+    ),
+    "error-frames": FaultSet(
+        "a burst of 20 error frames at 6.0 s (bus trouble)",
+        ({"kind": "error_frames", "start": 6.0, "count": 20},),
+        failsafe_expected=True,
+    ),
+}
+
+
+@dataclass
+class Injector:
+    contract: Contract
+    specs: tuple[dict[str, Any], ...]
+    seed: int
+    injected: Counter[str] = field(default_factory=Counter)
+
+    def __post_init__(self) -> None:
+        self.rng = random.Random(self.seed * 7919 + 17)
+        c = self.contract
+        self.speed_id = c.spec("SPEED_SENSORS").frame_id
+        self.tcu_inputs = c.rx_ids("TCU")
+        self.known = set(c.by_id)
+        self.history: deque[tuple[float, can.Message]] = deque(maxlen=2000)
+        self._burst_left = 0
+        self._next: dict[int, float] = {}
+        self._flood_acc: dict[int, float] = {}
+        self._done: set[int] = set()
+        self.sensor_stop_at: float | None = None
+        for s in self.specs:
+            if s.get("kind") not in {
+                "drop",
+                "sensor_stop",
+                "corrupt",
+                "replay",
+                "forge_command",
+                "flood_zero",
+                "flood_random",
+                "error_frames",
+            }:
+                raise ConfigError(f"unknown fault kind {s.get('kind')!r}")
+            if s["kind"] == "sensor_stop":
+                self.sensor_stop_at = float(s.get("start", 0.0))
+
+    @staticmethod
+    def _active(s: dict[str, Any], now: float) -> bool:
+        return float(s.get("start", 0.0)) <= now < float(s.get("end", float("inf")))
+
+    def emulator(self, frames: list[can.Message], now: float) -> list[can.Message]:
+        out: list[can.Message] = []
+        for m in frames:
+            if m.arbitration_id == self.speed_id:
+                self.history.append((now, m))
+        for i, s in enumerate(self.specs):
+            if not self._active(s, now):
+                continue
+            kind = s["kind"]
+            if kind == "drop":
+                kept = []
+                for m in frames:
+                    every = float(s.get("burst_every", 0.0))
+                    if every and now >= self._next.get(i, every):
+                        self._next[i] = now + every
+                        self._burst_left = int(s.get("burst", 0))
+                    if self._burst_left > 0 and m.arbitration_id == self.speed_id:
+                        self._burst_left -= 1
+                        self.injected["drop_burst"] += 1
+                    elif self.rng.random() < float(s.get("pct", 0.0)) / 100.0:
+                        self.injected["drop"] += 1
+                    else:
+                        kept.append(m)
+                frames = kept
+            elif kind == "sensor_stop":
+                n = len(frames)
+                frames = [m for m in frames if m.arbitration_id != self.speed_id]
+                self.injected["sensor_stop"] += n - len(frames)
+            elif kind == "corrupt":
+                for m in frames:
+                    if m.arbitration_id in self.tcu_inputs and self.rng.random() < float(s.get("pct", 0.0)) / 100:
+                        data = bytearray(m.data)
+                        bit = self.rng.randrange(len(data) * 8)
+                        data[bit // 8] ^= 1 << (bit % 8)
+                        m.data = data
+                        self.injected["corrupt"] += 1
+            elif kind == "replay" and now >= self._next.get(i, 0.0):
+                self._next[i] = now + float(s.get("every", 0.05))
+                age = float(s.get("age", 0.2))
+                old = next((m for t, m in self.history if t >= now - age), None)
+                if old is not None and now - age >= self.history[0][0]:
+                    out.append(
+                        can.Message(
+                            arbitration_id=old.arbitration_id, data=bytes(old.data), is_extended_id=False, timestamp=now
+                        )
+                    )
+                    self.injected["replay"] += 1
+            elif kind == "forge_command" and now >= self._next.get(i, 0.0):
+                self._next[i] = now + float(s.get("every", 0.01))
+                spec = self.contract.spec("TCC_COMMAND")
+                raw = bytearray(
+                    spec.message.encode({"CMD_CRC": 0, "CMD_Counter": 3, "TccMode": 3, "ClutchPressureCmd": 1500.0})
+                )
+                out.append(can.Message(arbitration_id=spec.frame_id, data=bytes(raw), is_extended_id=False))
+                self.injected["forge_command"] += 1
+            elif kind in ("flood_zero", "flood_random"):
+                period = 0.3e-3 if kind == "flood_zero" else 0.5e-3
+                acc = self._flood_acc.get(i, 0.0) + 1e-3
+                while acc >= period:
+                    acc -= period
+                    if kind == "flood_zero":
+                        out.append(can.Message(arbitration_id=0x000, data=bytes(8), is_extended_id=False))
+                    else:
+                        fid = self.rng.randrange(0x800)
+                        while fid in self.known:
+                            fid = self.rng.randrange(0x800)
+                        n = self.rng.randrange(9)
+                        out.append(
+                            can.Message(
+                                arbitration_id=fid,
+                                data=bytes(self.rng.randrange(256) for _ in range(n)),
+                                is_extended_id=False,
+                            )
+                        )
+                    self.injected[kind] += 1
+                self._flood_acc[i] = acc
+            elif kind == "error_frames" and i not in self._done:
+                self._done.add(i)
+                for _ in range(int(s.get("count", 20))):
+                    out.append(can.Message(is_error_frame=True))
+                self.injected["error_frames"] += int(s.get("count", 20))
+        return out + frames
+
+    def tcu(self, frames: list[can.Message], now: float) -> list[can.Message]:
+        return frames
+
+
+def fault_hooks(name: str, seed: int, contract: Contract) -> tuple[Injector, FaultSet]:
+    if name not in FAULT_SETS:
+        raise ConfigError(f"unknown fault set {name!r}; `tcc-study faults --list` shows them")
+    fs = FAULT_SETS[name]
+    return Injector(contract, fs.specs, seed), fs

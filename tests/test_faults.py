@@ -1,0 +1,93 @@
+"""Fault injection on the virtual bus (lockstep), each with its pass criterion stated."""
+
+import random
+
+import can
+import numpy as np
+import pytest
+
+from tcc_tools.runner import RunSpec, run_closed_loop
+from tcu.codec import Classification, Receiver, Transmitter
+
+
+def run(faults, level=25.0, controller="idobc"):
+    return run_closed_loop(RunSpec(controller=controller, level_pct=level, seed=0, faults=faults), keep_nodes=True)
+
+
+def test_loss10_no_lockup_no_false_failsafe():
+    """Pass: 10 % random loss + 5-frame bursts, 25 % disturbance: no false fail-safe; lock-ups no worse
+    than without loss (at 25 % the disturbance itself causes some, see README)."""
+    base = run_closed_loop(RunSpec(controller="idobc", level_pct=25.0, seed=0)).metrics
+    m = run("loss10").metrics
+    print(
+        f"loss10: RMS {m['rms_error_rpm']:.2f} RPM (no loss {base['rms_error_rpm']:.2f}), lock-ups {m['lockup_events']}"
+    )
+    assert m["false_failsafe_events"] == 0 and m["failsafe_entries"] == 0
+    assert m["lockup_events"] <= base["lockup_events"] + 1
+    assert m["tracking_rms_rpm"] < base["tracking_rms_rpm"] + 1.0
+
+
+def test_sensor_stop_reaches_zero_pressure_within_80ms_and_recovers_without_step():
+    res = run("sensor-stop", level=0.0)
+    m = res.metrics
+    print(f"sensor-stop: failsafe_reaction_ms = {m['failsafe_reaction_ms']:.0f}")
+    assert m["failsafe_reaction_ms"] <= 80.0
+    assert m["failsafe_entries"] == 1 and m["false_failsafe_events"] == 0
+    t, p, mode = res.data["t"], res.data["pressure_cmd_kpa"], res.data["mode"]
+    p = p[np.isfinite(p)]
+    assert np.max(np.abs(np.diff(p))) <= 100e5 * 1e-3 / 1e3 + 0.1  # never beyond the 100 bar/s rate limit (kPa/ms)
+    assert mode[-1] == 2 and np.any((t > 7.0) & (mode == 4))  # back in SLIP after FAIL_SAFE
+
+
+@pytest.mark.parametrize(
+    ("faults", "kind", "cls"),
+    [
+        ("corrupt", "corrupt", "WRONG_CRC"),
+        ("replay", "replay", "WRONG_SEQUENCE"),
+        ("forge", "forge_command", "FOREIGN_TX"),
+        ("flood-zero", "flood_zero", "UNKNOWN_ID"),
+        ("flood-random", "flood_random", "UNKNOWN_ID"),
+        ("error-frames", "error_frames", "ERROR_FRAME"),
+    ],
+)
+def test_every_injected_frame_is_rejected_and_counted(faults, kind, cls):
+    res = run(faults)
+    m = res.metrics
+    assert m["injected_faults"][kind] > 0
+    assert m["rejected_frames"] == {cls: m["injected_faults"][kind]}
+    if faults == "forge":
+        assert res.tcu is not None and res.tcu.counters.foreign_commands == m["injected_faults"][kind]
+    if faults.startswith("flood"):
+        assert m["false_failsafe_events"] == 0  # the TCU kept ticking and controlling through the flood
+        assert res.tcu is not None and res.tcu.counters.ticks == 10_000
+
+
+def test_a_million_random_and_mutated_frames_are_all_classified(contract):
+    rng = random.Random(5)
+    rx = Receiver(contract, "TCU")
+    tx = Transmitter(contract, ["SPEED_SENSORS", "ENGINE_TORQUE", "TESTER_REQUEST"])
+    good = [tx.frame(n, {}) for n in ("SPEED_SENSORS", "ENGINE_TORQUE", "TESTER_REQUEST") for _ in range(15)]
+    n = 1_000_000
+    for i in range(n):
+        if i % 2:
+            base = rng.choice(good)
+            data = bytearray(base.data)
+            for _ in range(rng.randrange(1, 4)):
+                data[rng.randrange(len(data))] = rng.randrange(256)
+            msg = can.Message(
+                arbitration_id=base.arbitration_id,
+                data=bytes(data[: rng.randrange(len(data) + 1)]),
+                is_extended_id=False,
+            )
+        else:
+            ext = rng.random() < 0.2
+            size = rng.randrange(9)
+            msg = can.Message(
+                arbitration_id=rng.randrange(0x20000000 if ext else 0x800),
+                is_extended_id=ext,
+                data=bytes(rng.randrange(256) for _ in range(size)),
+                is_remote_frame=rng.random() < 0.01,
+            )
+        rx.receive(msg, i * 1e-4)
+    assert sum(rx.counts.values()) == n
+    assert all(isinstance(c, Classification) for c in rx.counts)
