@@ -28,6 +28,18 @@ SETTLE_S = 1.0
 LOWPASS_HZ = 5.0
 SLIP_MODE = 2
 
+PHASE_METRICS = (
+    "lockup_events",
+    "lockup_time_s",
+    "coupled_time_s",
+    "rms_error_rpm",
+    "max_abs_error_rpm",
+    "tracking_rms_rpm",
+    "isolation_ratio",
+    "min_slip_rpm",
+)
+"""The metrics computed over the slip-control phase (NaN when the TCU never reached SLIP)."""
+
 
 def lowpass(x: np.ndarray, t: np.ndarray, hz: float = LOWPASS_HZ) -> np.ndarray:
     """First-order low-pass (exact for a held input) over samples at times ``t``."""
@@ -120,21 +132,7 @@ class SlipMetrics:
         }
         n = self._n
         if n == 0:
-            out.update(
-                dict.fromkeys(
-                    (
-                        "lockup_events",
-                        "lockup_time_s",
-                        "coupled_time_s",
-                        "rms_error_rpm",
-                        "max_abs_error_rpm",
-                        "tracking_rms_rpm",
-                        "isolation_ratio",
-                        "min_slip_rpm",
-                    ),
-                    math.nan,
-                )
-            )
+            out.update(dict.fromkeys(PHASE_METRICS, math.nan))
             return out
         out.update(
             lockup_events=self._entries,

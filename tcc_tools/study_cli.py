@@ -17,22 +17,11 @@ import sys
 from collections.abc import Sequence
 from typing import Any
 
+from tcc_tools.metrics import PHASE_METRICS
 from tcu.controllers.slip import CONTROLLERS
 from tcu.errors import ConfigError, TccError
 
-METRIC_ORDER = (
-    "lockup_events",
-    "lockup_time_s",
-    "coupled_time_s",
-    "rms_error_rpm",
-    "max_abs_error_rpm",
-    "tracking_rms_rpm",
-    "isolation_ratio",
-    "min_slip_rpm",
-    "pressure_max_kpa",
-    "tick_us_median",
-    "realtime_factor",
-)
+METRIC_ORDER = (*PHASE_METRICS, "pressure_max_kpa", "tick_us_median", "realtime_factor")
 
 
 def _fmt(v: Any) -> str:

@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from tcc_tools.metrics import PHASE_METRICS
 from tcu.errors import ConfigError
 
 CSV_FIELDS = (
@@ -34,14 +35,7 @@ CSV_FIELDS = (
     "torque_signal_error_pct",
     "duration_s",
     "engaged_at_s",
-    "lockup_events",
-    "lockup_time_s",
-    "coupled_time_s",
-    "rms_error_rpm",
-    "max_abs_error_rpm",
-    "tracking_rms_rpm",
-    "isolation_ratio",
-    "min_slip_rpm",
+    *PHASE_METRICS,
     "pressure_max_kpa",
     "state_error_p99_rpm",
     "tick_us_median",
