@@ -338,13 +338,16 @@ def write_figures(results: list[dict[str, Any]], out: Path) -> list[Path]:
         plt.close(fig)
         paths.append(p)
     fig, axs = plt.subplots(1, 2, figsize=(11, 4))
-    for plant, style in zip(plants, ("--", "-"), strict=False):
+    styles = {"nonlinear": "-", "thesis": ":"}
+    for plant in plants:
+        style = styles.get(plant, "-")
         for k, c in enumerate(controllers):
             means = [_stats(_group(rows, plant, c, lv), "tracking_rms_rpm")[0] for lv in levels]
             locks = [_stats(_group(rows, plant, c, lv), "lockup_events")[0] for lv in levels]
             axs[0].plot(levels, means, style, marker="o", color=f"C{k}", label=f"{c} ({plant})")
             axs[1].plot(levels, locks, style, marker="o", color=f"C{k}", label=f"{c} ({plant})")
-    axs[0].set_ylabel("tracking RMS error [RPM]")
+    axs[0].set_ylabel("tracking RMS error [RPM], log scale")
+    axs[0].set_yscale("log")
     axs[1].set_ylabel("lock-up events per run")
     for ax in axs:
         ax.set_xlabel("disturbance level [% of state RPM]")
