@@ -61,12 +61,47 @@ FAULT_SETS: dict[str, FaultSet] = {
         "fuzzing: random foreign IDs and data every 0.5 ms from 5 s to 7 s",
         ({"kind": "flood_random", "start": 5.0, "end": 7.0},),
     ),
+    "delay": FaultSet(
+        "speed frames 3 ms late with 0-3 ms jitter (so also reordered) from 5 s",
+        ({"kind": "delay", "start": 5.0, "ms": 3.0, "jitter_ms": 3.0},),
+    ),
+    "stale": FaultSet(
+        "speed values frozen 6.0-6.5 s behind a valid counter and CRC (not detectable by E2E)",
+        ({"kind": "stale", "start": 6.0, "end": 6.5},),
+    ),
+    "dropout": FaultSet(
+        "turbine speed reads 0 RPM from 6.0 s to 6.5 s (sensor dropout, valid frames)",
+        ({"kind": "dropout", "start": 6.0, "end": 6.5},),
+        failsafe_expected=True,
+    ),
+    "glitch": FaultSet(
+        "one pump-speed frame reads double every 0.5 s from 5 s (tooth-count glitch)",
+        ({"kind": "glitch", "start": 5.0, "every": 0.5},),
+    ),
     "error-frames": FaultSet(
         "a burst of 20 error frames at 6.0 s (bus trouble)",
         ({"kind": "error_frames", "start": 6.0, "count": 20},),
         failsafe_expected=True,
     ),
 }
+
+
+KINDS = frozenset(
+    {
+        "drop",
+        "sensor_stop",
+        "corrupt",
+        "replay",
+        "forge_command",
+        "flood_zero",
+        "flood_random",
+        "error_frames",
+        "delay",
+        "stale",
+        "dropout",
+        "glitch",
+    }
+)
 
 
 @dataclass
@@ -88,17 +123,14 @@ class Injector:
         self._flood_acc: dict[int, float] = {}
         self._done: set[int] = set()
         self.sensor_stop_at: float | None = None
+        self._held: list[tuple[float, int, can.Message]] = []
+        self._frozen: dict[str, float] | None = None
+        from tcu.codec import Transmitter
+
+        self._speed_tx = Transmitter(self.contract, ["SPEED_SENSORS"])
+        self._speed_msg = self.contract.spec("SPEED_SENSORS").message
         for s in self.specs:
-            if s.get("kind") not in {
-                "drop",
-                "sensor_stop",
-                "corrupt",
-                "replay",
-                "forge_command",
-                "flood_zero",
-                "flood_random",
-                "error_frames",
-            }:
+            if s.get("kind") not in KINDS:
                 raise ConfigError(f"unknown fault kind {s.get('kind')!r}")
             if s["kind"] == "sensor_stop":
                 self.sensor_stop_at = float(s.get("start", 0.0))
@@ -131,6 +163,21 @@ class Injector:
                     else:
                         kept.append(m)
                 frames = kept
+            elif kind == "delay":
+                # hold speed frames for ms (+ uniform jitter) ticks: late data, and reordering with jitter
+                keep = []
+                for m in frames:
+                    if m.arbitration_id == self.speed_id:
+                        lag = float(s.get("ms", 0.0)) + self.rng.uniform(0.0, float(s.get("jitter_ms", 0.0)))
+                        self._held.append((now + lag * 1e-3, len(self._held), m))
+                        self.injected["delay"] += 1
+                    else:
+                        keep.append(m)
+                due = sorted((x for x in self._held if x[0] <= now + 1e-9), key=lambda x: x[0])
+                self._held = [x for x in self._held if x[0] > now + 1e-9]
+                frames = keep + [m for _t, _n, m in due]
+            elif kind in ("stale", "dropout", "glitch"):
+                frames = [self._rewrite(kind, s, i, m, now) if m.arbitration_id == self.speed_id else m for m in frames]
             elif kind == "sensor_stop":
                 n = len(frames)
                 frames = [m for m in frames if m.arbitration_id != self.speed_id]
@@ -189,6 +236,25 @@ class Injector:
                     out.append(can.Message(is_error_frame=True))
                 self.injected["error_frames"] += int(s.get("count", 20))
         return out + frames
+
+    def _rewrite(self, kind: str, s: dict[str, Any], i: int, m: can.Message, now: float) -> can.Message:
+        """Re-encode a speed frame with a valid counter and CRC but wrong content."""
+        values = self._speed_msg.decode(bytes(m.data), decode_choices=False)
+        if kind == "stale":
+            if self._frozen is None:
+                self._frozen = {"PumpSpeed": values["PumpSpeed"], "TurbineSpeed": values["TurbineSpeed"]}
+            values.update(self._frozen)
+        elif kind == "dropout":
+            values[str(s.get("signal", "TurbineSpeed"))] = 0.0
+        else:  # glitch: one frame reads double speed every `every` s (a tooth-count error)
+            if now < self._next.get(i, 0.0):
+                return m
+            self._next[i] = now + float(s.get("every", 0.5))
+            values["PumpSpeed"] = min(values["PumpSpeed"] * 2.0, 8000.0)
+        self.injected[kind] += 1
+        counter = int(values["SPD_Counter"])
+        self._speed_tx._counters["SPEED_SENSORS"] = (counter - 1) % 15  # keep the sender's sequence
+        return self._speed_tx.frame("SPEED_SENSORS", values, m.timestamp)
 
     def tcu(self, frames: list[can.Message], now: float) -> list[can.Message]:
         return frames

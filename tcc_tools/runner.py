@@ -174,6 +174,7 @@ def run_closed_loop(
         metrics["false_failsafe_events"] = max(0, entries - 1) if fault_set.failsafe_expected else entries
         metrics["failsafe_reaction_ms"] = _reaction_ms(data, injector.sensor_stop_at)
         metrics["frames_received_by_tcu"] = sum(tcu.rx.counts.values())
+        metrics["implausible_samples"] = tcu.counters.implausible_samples
     metrics["rejected_frames"] = {c.name: n for c, n in tcu.rx.counts.items() if c.rejected and n}
     return RunResult(metrics, data, tcu if keep_nodes else None, emu if keep_nodes else None)
 

@@ -62,6 +62,33 @@ def test_every_injected_frame_is_rejected_and_counted(faults, kind, cls):
         assert res.tcu is not None and res.tcu.counters.ticks == 10_000
 
 
+def test_delay_and_jitter_reorder_frames_which_are_rejected_without_failsafe():
+    """Pass: 3 ms late + 0-3 ms jitter: reordered frames are rejected (WRONG_SEQUENCE), no fail-safe."""
+    m = run("delay", level=10.0).metrics
+    assert m["injected_faults"]["delay"] == 5000
+    assert m["rejected_frames"].get("WRONG_SEQUENCE", 0) > 0 and m["failsafe_entries"] == 0
+    assert m["lockup_events"] == 0
+
+
+def test_tooth_count_glitches_are_held_and_counted():
+    m = run("glitch", level=10.0).metrics
+    assert m["implausible_samples"] == m["injected_faults"]["glitch"] == 10
+    assert m["failsafe_entries"] == 0 and m["lockup_events"] == 0
+
+
+def test_sensor_dropout_to_zero_drives_the_safe_state():
+    m = run("dropout", level=10.0).metrics
+    assert m["failsafe_entries"] == 1 and m["false_failsafe_events"] == 0
+
+
+def test_stale_values_behind_a_valid_counter_are_not_detected():
+    """A known gap, pinned so that it is visible: E2E cannot see frozen content, and no signal-level
+    plausibility rule catches a frozen slip within 0.5 s."""
+    m = run("stale", level=10.0).metrics
+    assert m["injected_faults"]["stale"] == 500
+    assert m["rejected_frames"] == {} and m["failsafe_entries"] == 0
+
+
 def test_a_million_random_and_mutated_frames_are_all_classified(contract):
     rng = random.Random(5)
     rx = Receiver(contract, "TCU")

@@ -104,12 +104,20 @@ def test_canplayer_replay_into_a_tcu_then_safe_state(contract, lockstep_capture,
     replay = tmp_path / "replay.log"
     replay.write_text("\n".join(retimed) + "\n")
     out = tmp_path / "tcu.log"
-    tcu = spawn("tcu.cli", "--controller", "pi", "--log", str(out), "-v")
-    wait_for_tcu(contract)
-    subprocess.run(["canplayer", "-I", str(replay)], check=True, timeout=120)
-    time.sleep(0.5)
-    tcu.send_signal(signal.SIGTERM)
-    _o, err = tcu.communicate(timeout=30)
+    cmd_id = contract.spec("TCC_COMMAND").frame_id
+    # the TCU's commands are captured by candump (a C client), not by the TCU's own --log: inside UML
+    # every python write to the host filesystem costs enough to make the TCU drop input frames
+    with out.open("w") as fh:
+        dump = subprocess.Popen(["candump", "-L", f"vcan0,{cmd_id:03X}:7FF"], stdout=fh)
+        tcu = spawn("tcu.cli", "--controller", "pi", "-v")
+        wait_for_tcu(contract)
+        subprocess.run(["canplayer", "-I", str(replay)], check=True, timeout=120)
+        time.sleep(0.5)
+        tcu.send_signal(signal.SIGTERM)
+        _o, err = tcu.communicate(timeout=30)
+        time.sleep(0.2)
+        dump.send_signal(signal.SIGINT)
+        dump.wait(timeout=10)
     assert tcu.returncode == 0, err
     cmd = contract.spec("TCC_COMMAND")
     modes = [
