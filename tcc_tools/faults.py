@@ -265,3 +265,44 @@ def fault_hooks(name: str, seed: int, contract: Contract) -> tuple[Injector, Fau
         raise ConfigError(f"unknown fault set {name!r}; `tcc-study faults --list` shows them")
     fs = FAULT_SETS[name]
     return Injector(contract, fs.specs, seed), fs
+
+
+ADDITIVE_KINDS = frozenset({"replay", "forge_command", "flood_zero", "flood_random"})
+"""What a separate node on a real bus can do: add frames (it cannot drop or alter other nodes' frames)."""
+
+
+def run_injector_node(
+    name: str, bus: can.BusABC, contract: Contract, seed: int, duration: float | None
+) -> Counter[str]:
+    """A standalone injector node: the additive faults of set ``name`` on a live bus, in real time.
+
+    It listens to the bus (speed frames for ``replay``) and sends what the injector produces every 1 ms;
+    times in the fault specs are seconds since it started.
+    """
+    import time
+
+    fs = FAULT_SETS.get(name)
+    if fs is None:
+        raise ConfigError(f"unknown fault set {name!r}; `tcc-study faults --list` shows them")
+    kinds = {s["kind"] for s in fs.specs}
+    if not kinds <= ADDITIVE_KINDS:
+        raise ConfigError(
+            f"fault set {name!r} needs to drop or alter other nodes' frames ({', '.join(sorted(kinds))}); "
+            "a separate node can only add frames: replay, forge, flood-zero, flood-random"
+        )
+    inj = Injector(contract, fs.specs, seed)
+    t0 = time.monotonic()
+    due = 0.0
+    while duration is None or time.monotonic() - t0 < duration:
+        msg = bus.recv(timeout=max(0.0, due - (time.monotonic() - t0)))
+        if msg is not None and msg.arbitration_id == inj.speed_id:
+            inj.history.append((time.monotonic() - t0, msg))  # what `replay` re-sends later
+        if time.monotonic() - t0 < due:
+            continue
+        for out in inj.emulator([], due):
+            try:
+                bus.send(out)
+            except (can.CanError, OSError):
+                inj.injected["send_failures"] += 1
+        due += 1e-3
+    return inj.injected

@@ -107,6 +107,24 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_inject(args: argparse.Namespace) -> int:
+    from tcc_tools.faults import run_injector_node
+    from tcu.bus import open_bus
+    from tcu.codec import Contract
+
+    contract = Contract(args.dbc)
+    bus = open_bus(args.interface, args.channel, args.bitrate)
+    try:
+        counts = run_injector_node(args.faults, bus, contract, args.seed, args.duration)
+    except KeyboardInterrupt:
+        counts = None
+    finally:
+        bus.shutdown()
+    if counts is not None:
+        print(json.dumps(dict(counts)))
+    return 0
+
+
 def cmd_faults(args: argparse.Namespace) -> int:
     from tcc_tools.faults import FAULT_SETS
 
@@ -150,6 +168,15 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-progress", action="store_true")
     s.add_argument("--out", required=True, metavar="DIR")
     s.set_defaults(func=cmd_sweep)
+    from tcu.cli import add_bus_options
+
+    inj = sub.add_parser("inject", help="standalone injector node on a live bus (additive fault sets)")
+    add_bus_options(inj)
+    inj.add_argument("--faults", required=True, metavar="NAME")
+    inj.add_argument("--duration", type=float)
+    inj.add_argument("--seed", type=int, default=0)
+    inj.add_argument("--dbc")
+    inj.set_defaults(func=cmd_inject)
     f = sub.add_parser("faults", help="list the built-in fault sets")
     f.add_argument("--list", action="store_true")
     f.set_defaults(func=cmd_faults)

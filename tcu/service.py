@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import enum
 import math
+from collections import deque
 from dataclasses import dataclass, field
 
 import can
@@ -141,6 +142,7 @@ class TcuCore:
         self._last_speeds: tuple[float, float] | None = None
         self._implausible_run = 0
         self._bus_error_until = -math.inf
+        self._send_failures: deque[float] = deque(maxlen=20)
         self.omega_p = 0.0
         self.omega_t = 0.0
         self.slip_target = self.config.slip_target or 0.0
@@ -158,8 +160,14 @@ class TcuCore:
         return c
 
     def report_bus_error(self, now: float) -> None:
-        """The scheduler reports a send failure or bus-off indication."""
-        self._bus_error_until = now + self.bus_error_hold
+        """The scheduler reports a failed send or receive.  One failure is counted, not acted on: SocketCAN
+        returns ENOBUFS at once when its transmit queue is momentarily full (python-can #2004).  Twenty
+        failures within 100 ms are bus trouble (bus-off itself is only visible through error frames)."""
+        self.counters.tx_failures += 1
+        fails = self._send_failures
+        fails.append(now)
+        if len(fails) == fails.maxlen and now - fails[0] <= 0.1:
+            self._bus_error_until = now + self.bus_error_hold
 
     def report_overruns(self, missed: int) -> None:
         self.counters.overruns += missed
