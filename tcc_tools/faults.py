@@ -78,6 +78,11 @@ FAULT_SETS: dict[str, FaultSet] = {
         "one pump-speed frame reads double every 0.5 s from 5 s (tooth-count glitch)",
         ({"kind": "glitch", "start": 5.0, "every": 0.5},),
     ),
+    "bus-off": FaultSet(
+        "bus-off indications (error frames with the CAN_ERR_BUSOFF class) every 5 ms, 6.0-6.2 s",
+        ({"kind": "error_frames", "start": 6.0, "end": 6.2, "count": 1, "every": 0.005, "class": 0x40},),
+        failsafe_expected=True,
+    ),
     "error-frames": FaultSet(
         "a burst of 20 error frames at 6.0 s (bus trouble)",
         ({"kind": "error_frames", "start": 6.0, "count": 20},),
@@ -230,10 +235,21 @@ class Injector:
                         )
                     self.injected[kind] += 1
                 self._flood_acc[i] = acc
-            elif kind == "error_frames" and i not in self._done:
+            elif kind == "error_frames" and (i not in self._done or (s.get("every") and now >= self._next.get(i, 0))):
+                # python-can exposes bus state only through error frames (its bus state reads ACTIVE on
+                # socketcan and virtual), so a bus-off indication is an error frame of class CAN_ERR_BUSOFF
                 self._done.add(i)
+                self._next[i] = now + float(s.get("every", 0.0) or 1e9)
                 for _ in range(int(s.get("count", 20))):
-                    out.append(can.Message(is_error_frame=True))
+                    out.append(
+                        can.Message(
+                            is_error_frame=True,
+                            arbitration_id=int(s.get("class", 0)),
+                            dlc=8,
+                            data=bytes(8),
+                            is_extended_id=False,
+                        )
+                    )
                 self.injected["error_frames"] += int(s.get("count", 20))
         return out + frames
 

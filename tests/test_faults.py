@@ -89,6 +89,31 @@ def test_stale_values_behind_a_valid_counter_are_not_detected():
     assert m["rejected_frames"] == {} and m["failsafe_entries"] == 0
 
 
+def test_bus_off_indications_drive_the_safe_state():
+    m = run("bus-off", level=10.0).metrics
+    assert m["rejected_frames"] == {"ERROR_FRAME": m["injected_faults"]["error_frames"]} and m["failsafe_entries"] == 1
+
+
+def test_memory_stays_bounded_under_a_flood():
+    import tracemalloc
+
+    def peak(faults):
+        tracemalloc.start()
+        m = run_closed_loop(RunSpec(controller="pi", level_pct=0.0, seed=0, duration=6.5, faults=faults)).metrics
+        p = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+        return p, m
+
+    base, _ = peak(None)
+    flood, m = peak("flood-zero")
+    print(
+        f"peak traced memory: {base / 1e6:.1f} MB without faults, {flood / 1e6:.1f} MB with "
+        f"{m['injected_faults']['flood_zero']} flood frames"
+    )
+    assert m["injected_faults"]["flood_zero"] > 4000
+    assert flood < 1.2 * base
+
+
 def test_a_million_random_and_mutated_frames_are_all_classified(contract):
     rng = random.Random(5)
     rx = Receiver(contract, "TCU")
