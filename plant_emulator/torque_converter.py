@@ -32,7 +32,8 @@ Resolutions of the seed (each decided, see design notes §2)
 
   ``C_f`` of Table 2.1 is the friction coefficient ``f``.
 
-Integration: classical RK4 at ``h = 1 ms`` (one step per control tick), subdivided when the clutch's
+Integration (in :class:`plant_emulator.plant.Plant`, which adds the driveline states): classical RK4 at
+``h = 1 ms`` (one step per control tick), subdivided when the clutch's
 slip stiffness ``k = mu n r F / alpha (1/J_p + 1/J_t)`` would exceed ``h k <= 1.5`` (RK4's real-axis
 stability limit is 2.78).  The flow mode has a time constant of ~8 ms at stall, the driveline mode is
 near 18 Hz, and the plant evaluates the 40-50 Hz firing pulse at every RK4 stage angle, so 1 ms is
@@ -161,37 +162,3 @@ class TorqueConverter:
         stiffness = c.torque_per_newton * force / c.alpha * (1.0 / self.j_pump + 1.0 / self.j_turbine)
         h = self.max_substep if stiffness <= 0.0 else min(self.max_substep, 1.5 / stiffness)
         return max(1, math.ceil(dt / h - 1e-9))
-
-    def step(
-        self,
-        state: ConverterState,
-        dt: float,
-        t_engine: float,
-        t_load: float,
-        pressure: float,
-        n: int = 0,
-        t_stator: float = 0.0,
-    ) -> None:
-        """Advance ``state`` in place by ``dt`` s (RK4, inputs held over the step)."""
-        n = n or self.substeps(pressure, dt)
-        h = dt / n
-        x = state.as_tuple()
-        f = self.derivatives
-        for _ in range(n):
-            k1 = f(x, t_engine, t_load, pressure, t_stator)
-            x2 = (x[0] + 0.5 * h * k1[0], x[1] + 0.5 * h * k1[1], x[2] + 0.5 * h * k1[2], x[3] + 0.5 * h * k1[3])
-            k2 = f(x2, t_engine, t_load, pressure, t_stator)
-            x3 = (x[0] + 0.5 * h * k2[0], x[1] + 0.5 * h * k2[1], x[2] + 0.5 * h * k2[2], x[3] + 0.5 * h * k2[3])
-            k3 = f(x3, t_engine, t_load, pressure, t_stator)
-            x4 = (x[0] + h * k3[0], x[1] + h * k3[1], x[2] + h * k3[2], x[3] + h * k3[3])
-            k4 = f(x4, t_engine, t_load, pressure, t_stator)
-            h6 = h / 6.0
-            x = (
-                x[0] + h6 * (k1[0] + 2.0 * k2[0] + 2.0 * k3[0] + k4[0]),
-                x[1] + h6 * (k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1]),
-                max(0.0, x[2] + h6 * (k1[2] + 2.0 * k2[2] + 2.0 * k3[2] + k4[2])),  # one-way clutch
-                x[3] + h6 * (k1[3] + 2.0 * k2[3] + 2.0 * k3[3] + k4[3]),
-            )
-        state.omega_p, state.omega_t, state.omega_s, state.q = x
-        # refresh the reported torques at the end state
-        f(x, t_engine, t_load, pressure, t_stator)

@@ -13,7 +13,7 @@ import math
 import os
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -188,7 +188,3 @@ def _reaction_ms(data: dict[str, Any], stop_at: float | None) -> float:
     if not after.any():
         return math.nan
     return float((t[after][0] - stop_at) * 1e3)
-
-
-def with_overrides(spec: RunSpec, **changes: Any) -> RunSpec:
-    return replace(spec, **changes)
