@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 from typing import Any
 
@@ -62,10 +61,3 @@ def open_logger(path: str | Path) -> can.Listener:
         return can.Logger(str(p))
     except (OSError, ValueError) as exc:
         raise ConfigError(f"cannot open log file {p}: {exc}") from exc
-
-
-def finite_or_error(name: str, value: float) -> float:
-    """Reject NaN/inf from the CLI or a config with a clear message."""
-    if not math.isfinite(value):
-        raise ConfigError(f"{name} must be a finite number, got {value!r}")
-    return value

@@ -181,9 +181,6 @@ class Contract:
     def tx_ids(self, node: str) -> set[int]:
         return {s.frame_id for s in self.by_id.values() if node in s.message.senders}
 
-    def senders(self, spec: MessageSpec) -> list[str]:
-        return list(spec.message.senders)
-
 
 # -- transmit ----------------------------------------------------------------------------------------
 

@@ -75,10 +75,6 @@ class LinearModel:
             dx = dx + self.G_w @ w
         return dx
 
-    def equilibrium_slip_torque(self, x: FloatArray) -> float:
-        """Fluid torque the pump shaft absorbs at state ``x``, N·m (pump row times J_p, sign flipped)."""
-        return -float(self.inertias[0] * (self.A[0] @ x + self.e[0]))
-
 
 def _fluid_coefficients(tc: TorqueConverterParams, q: float) -> tuple[FloatArray, FloatArray]:
     """Torque coefficient matrix (N·m per rad/s) and constant torques (N·m) of the linearised flux."""
@@ -181,8 +177,3 @@ def controllable_subspace(A: FloatArray, B: FloatArray, tol: float = 1e-9) -> Fl
     if rank == 0:
         raise DesignError("the input reaches no state: (A, B) has an empty controllable subspace")
     return np.asarray(u[:, :rank])
-
-
-def momentum_direction(model: LinearModel) -> FloatArray:
-    """Left null vector ``[J_p, J_t, I_s]`` of A (total angular momentum)."""
-    return np.asarray(model.inertias.copy())

@@ -62,7 +62,6 @@ class RegulatorDesign:
     A_cm: FloatArray
     VtW: FloatArray
     Vte: FloatArray
-    CrV: FloatArray
     Crw: FloatArray
     B_pinv_W: FloatArray
     n_reach: int
@@ -128,7 +127,6 @@ def design_regulator(
         A_cm=A_cm,
         VtW=V.T @ W,
         Vte=V.T @ model.e,
-        CrV=CrV,
         Crw=Crw,
         B_pinv_W=np.linalg.pinv(B) @ W,
         n_reach=nr,
