@@ -138,7 +138,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         def summary() -> str:
             c = core.counters
             return (
-                f"state {core.state.name}, fail-safe entries {c.failsafe_entries}, frames received "
+                f"state {core.state.name}, fail-safe entries {c.failsafe_entries}"
+                + (f" {c.failsafe_causes}" if c.failsafe_causes else "")
+                + f", implausible samples {c.implausible_samples}, frames received "
                 f"{sum(core.rx.counts.values())}, rejected {core.rx.rejected_total}, overruns {c.overruns}, "
                 f"send failures {c.tx_failures}"
             )

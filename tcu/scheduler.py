@@ -136,35 +136,48 @@ class RealtimeScheduler:
     def now(self) -> float:
         return self.clock() - self.start_time
 
+    def _feed(self, msg: can.Message, now: float) -> None:
+        self.node.on_frame(msg, now)
+        for listener in self.listeners:
+            listener.on_message_received(msg)
+
     def run(self, duration: float | None = None) -> TickStats:
-        period = self.period
-        self.start_time = self.clock()
-        due = 0.0
+        # Clock reads are kept to three per tick plus one per received frame: on a platform where a system
+        # call is expensive (User-Mode Linux: ~60 us each, measured) they are a large part of the budget.
+        period, clock, stats = self.period, self.clock, self.stats
+        self.start_time = start = clock()
+        due = now = 0.0
+        drained = True  # the last recv found the queue empty
         while not self.stop.is_set():
-            now = self.now()
             if duration is not None and now >= duration:
                 break
             if now < due:
                 # wait for frames until the deadline (recv blocks, so no busy loop)
-                msg = self.bus.recv(timeout=max(0.0, due - now))
+                msg = self.bus.recv(timeout=due - now)
+                now = clock() - start
+                drained = msg is None
                 if msg is not None:
-                    t_rx = self.now()
-                    self.node.on_frame(msg, t_rx)
-                    for listener in self.listeners:
-                        listener.on_message_received(msg)
+                    self._feed(msg, now)
                 continue
             late = now - due
             if late >= period:
                 missed = int(late // period)
                 self.node.report_overruns(missed)
-                self.stats.missed += missed
+                stats.missed += missed
                 due += missed * period  # skip, do not burst
-            t0 = time.perf_counter()
+            if not drained:
+                # no recv has seen the queue empty since the last tick (an overrun left no time to wait, or a
+                # frame arrived just at the deadline): read what queued up first, so that a node which runs
+                # behind still sees all of its input -- a sensor frame queued behind another is not "late"
+                deliver(self.bus, self.node, now, self.listeners)
+                now = clock() - start
             frames = self.node.tick(now)
-            self.stats.add(time.perf_counter() - t0)
-            send_all(self.bus, self.node, frames, now, self.listeners, self.stats)
+            stats.add(clock() - start - now)
+            send_all(self.bus, self.node, frames, now, self.listeners, stats)
             due += period
-        return self.stats
+            drained = False
+            now = clock() - start
+        return stats
 
 
 class LockstepScheduler:

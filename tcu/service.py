@@ -106,6 +106,8 @@ class TcuCounters:
     ticks: int = 0
     overruns: int = 0
     failsafe_entries: int = 0
+    failsafe_causes: dict[str, int] = field(default_factory=dict)
+    """Fail-safe entries by the fault flag(s) that caused them."""
     implausible_samples: int = 0
     foreign_commands: int = 0
     tx_failures: int = 0
@@ -224,6 +226,13 @@ class TcuCore:
         target = cfg.slip_target if cfg.slip_target is not None else st.values["SlipTargetRequest"] * RAD_S_PER_RPM
         return enabled, target
 
+    def _enter_failsafe(self, causes: Fault) -> None:
+        self.state = TccState.FAIL_SAFE
+        c = self.counters
+        c.failsafe_entries += 1
+        key = "|".join(f.name or "" for f in Fault if f and f in causes)
+        c.failsafe_causes[key] = c.failsafe_causes.get(key, 0) + 1
+
     # -- tick ------------------------------------------------------------------------------------------
     def tick(self, now: float) -> list[can.Message]:
         """One control period at time ``now`` (s).  Returns frames to send."""
@@ -259,8 +268,7 @@ class TcuCore:
             self._healthy_since = now
         healthy = self._healthy_since is not None and now - self._healthy_since >= cfg.recovery_time - 1e-9
         if failsafe_cause and self.state not in (TccState.FAIL_SAFE, TccState.OPEN):
-            self.state = TccState.FAIL_SAFE
-            self.counters.failsafe_entries += 1
+            self._enter_failsafe(faults & FAILSAFE_CAUSES)
         if self.state == TccState.FAIL_SAFE:
             out = stage.ramp_to(0.0, cfg.release_rate, dt)
             if healthy:
@@ -282,8 +290,7 @@ class TcuCore:
             rec = self.controller.step(self.omega_p, self.omega_t, target, engine_torque, dt)
             faults |= rec.faults
             if rec.faults & Fault.CONTROLLER_NONFINITE:
-                self.state = TccState.FAIL_SAFE
-                self.counters.failsafe_entries += 1
+                self._enter_failsafe(Fault.CONTROLLER_NONFINITE)
             out = None
         self.pressure = stage.pressure if out is None else out.pressure
         self.faults = faults

@@ -4,8 +4,11 @@ Run them through the sandbox where the kernel has no CAN:  tools/vcan-sandbox --
 They skip without vcan0, unless TCC_REQUIRE_VCAN=1 (CI), where a missing vcan0 is a failure.
 """
 
+import ast
+import itertools
 import json
 import os
+import re
 import shutil
 import signal
 import socket
@@ -89,33 +92,34 @@ def test_two_processes_hold_slip_over_vcan0(contract, lockstep_capture):
     assert all(r["crc_failures"] == 0 for r in report["ids"])
 
 
-@pytest.mark.skipif(
-    os.environ.get("TCC_VCAN_SANDBOX") == "uml",
-    reason="inside User-Mode Linux every guest process shares one host CPU: a real-time TCU there received "
-    "14-16 % of a replayed 1 kHz stream and missed 35-47 % of its ticks (measured), so this test only "
-    "means something on a real kernel's vcan0",
-)
 def test_canplayer_replay_into_a_tcu_then_safe_state(contract, lockstep_capture, tmp_path):
-    keep = {f"{contract.spec(n).frame_id:03X}" for n in ("SPEED_SENSORS", "ENGINE_TORQUE", "TESTER_REQUEST")}
+    """canplayer replays the emulator's half of a recorded run into a real-time TCU with no emulator.
+
+    Pass: the TCU follows the replay into SLIP; it goes to FAIL_SAFE within 80 ms of the last replayed
+    sensor frame (bus timestamps from candump) and holds zero pressure until the orderly stop; every
+    fail-safe entry is a sensor timeout (nothing is misclassified as implausible or a bus error).
+    """
+    names_kept = ("SPEED_SENSORS", "ENGINE_TORQUE", "TESTER_REQUEST")
+    keep = {f"{contract.spec(n).frame_id:03X}" for n in names_kept}
     lines = [ln for ln in lockstep_capture.read_text().splitlines() if ln.split()[2].split("#")[0] in keep]
     t0 = float(lines[0].split()[0].strip("()"))
     # the capture's timestamps are lockstep wall time; canplayer honours timestamps, so re-time every
-    # frame: one SPEED_SENSORS frame per 3 ms -- a third of the simulated pace, because python-can's
-    # receive path inside User-Mode Linux keeps up with ~1 frame/ms at best (measured: at full pace the
-    # TCU's socket dropped ~90 % of the frames) and the sensor timeout is 10 ms
-    speed_id = f"{contract.spec('SPEED_SENSORS').frame_id:03X}"
+    # frame: one SPEED_SENSORS frame per 3 ms, a third of the simulated pace.  Inside User-Mode Linux a
+    # system call costs ~60 us (measured: getppid 50-67 us, socketcan send+recv ~0.9 ms), so a real-time
+    # python TCU there already spends most of each 1 ms tick in the kernel; at full pace it falls behind.
+    speed_id = contract.spec("SPEED_SENSORS").frame_id
     retimed, ms = [], 0
     for ln in lines:
         retimed.append(f"({t0 + ms * 3e-3:.6f}) {ln.split(maxsplit=1)[1]}")
-        ms += ln.split()[2].startswith(speed_id + "#")
+        ms += ln.split()[2].startswith(f"{speed_id:03X}#")
     replay = tmp_path / "replay.log"
     replay.write_text("\n".join(retimed) + "\n")
     out = tmp_path / "tcu.log"
-    cmd_id = contract.spec("TCC_COMMAND").frame_id
+    cmd = contract.spec("TCC_COMMAND")
     # the TCU's commands are captured by candump (a C client), not by the TCU's own --log: inside UML
     # every python write to the host filesystem costs enough to make the TCU drop input frames
     with out.open("w") as fh:
-        dump = subprocess.Popen(["candump", "-L", f"vcan0,{cmd_id:03X}:7FF"], stdout=fh)
+        dump = subprocess.Popen(["candump", "-L", f"vcan0,{cmd.frame_id:03X}:7FF,{speed_id:03X}:7FF"], stdout=fh)
         tcu = spawn("tcu.cli", "--controller", "pi", "-v")
         wait_for_tcu(contract)
         subprocess.run(["canplayer", "-I", str(replay)], check=True, timeout=120)
@@ -126,21 +130,36 @@ def test_canplayer_replay_into_a_tcu_then_safe_state(contract, lockstep_capture,
         dump.send_signal(signal.SIGINT)
         dump.wait(timeout=10)
     assert tcu.returncode == 0, err
-    cmd = contract.spec("TCC_COMMAND")
-    modes = [
-        (cmd.message.decode(m.data)["TccMode"], cmd.message.decode(m.data)["ClutchPressureCmd"])
-        for m in read_log(out)
+    frames = list(read_log(out))
+    last_sensor = max(m.timestamp for m in frames if m.arbitration_id == speed_id)
+    commands = [
+        (m.timestamp, str(d["TccMode"]), d["ClutchPressureCmd"])
+        for m in frames
         if m.arbitration_id == cmd.frame_id
+        for d in [cmd.message.decode(m.data)]
     ]
-    names = [str(mode) for mode, _p in modes]
-    print(f"replay: {len(lines)} frames replayed; TCU modes {sorted(set(names))}; {err.strip()}")
+    names = [mode for _t, mode, _p in commands]
+    runs = [(k, len(list(g))) for k, g in itertools.groupby(names)]
+    print(f"replay: {len(lines)} frames replayed; TCU command frames by mode, in order: {runs}; {err.strip()}")
     assert "SLIP" in names, "the TCU never followed the replay into slip control"
-    first_slip = names.index("SLIP")
-    after = modes[first_slip:]
-    assert any(str(mode) == "FAIL_SAFE" for mode, _p in after), "no safe state after the replay ended"
-    safe = [p for mode, p in after if str(mode) == "FAIL_SAFE"]
-    assert safe[-1] == 0.0
-    assert str(modes[-1][0]) == "OPEN" and modes[-1][1] == 0.0  # the orderly stop
+    after_end = [(t, mode, p) for t, mode, p in commands if t > last_sensor]
+    assert after_end, "the TCU sent nothing after the replay ended"
+    reaction = next(t for t, mode, _p in after_end if mode == "FAIL_SAFE") - last_sensor
+    final_fs = [(t, p) for t, mode, p in after_end if mode == "FAIL_SAFE"]
+    print(f"replay: safe state {reaction * 1e3:.1f} ms after the last sensor frame on the bus")
+    assert reaction <= 0.080
+    assert final_fs[-1][1] == 0.0 and all(p == 0.0 for t, p in final_fs if t > last_sensor + 0.3)
+    # nothing else happened after the replay: FAIL_SAFE, then the orderly stop's OPEN at zero pressure
+    assert {mode for _t, mode, _p in after_end} <= {"SLIP", "FAIL_SAFE", "OPEN"}
+    assert commands[-1][1:] == ("OPEN", 0.0)
+    # every replayed frame reached the TCU and passed its E2E checks, and no sample was implausible
+    summary = re.search(r"implausible samples (\d+), frames received (\d+), rejected (\d+)", err)
+    assert summary is not None and tuple(map(int, summary.groups())) == (0, len(lines), 0), err
+    # every fail-safe entry was a sensor timeout: the end of the replay, and -- inside UML, where one CPU
+    # with HZ=100 serves canplayer, candump and the TCU -- gaps of over 10 ms in canplayer's own output
+    # (measured: 41 gaps > 10 ms among 4000 sensor frames in one run)
+    causes = re.search(r"fail-safe entries \d+ (\{[^}]*\})", err)
+    assert causes is not None and set(ast.literal_eval(causes.group(1))) == {"SENSOR_INVALID"}, err
 
 
 def test_cansend_malformed_and_forged_frames_are_rejected_and_counted(contract):
