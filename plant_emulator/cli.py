@@ -16,6 +16,7 @@ from collections.abc import Sequence
 
 import can
 
+from plant_emulator.faults import SPEED_FRAME_REMOVERS, fault_set
 from plant_emulator.scenario import BUILTIN, load_scenario
 from plant_emulator.service import EmulatorConfig, EmulatorCore
 from tcu.bus import check_log_path, open_bus, open_logger
@@ -45,6 +46,11 @@ def build_parser() -> argparse.ArgumentParser:
         default=0.0,
         metavar="PCT",
         help="bias of the engine torque the ECM broadcasts, %%",
+    )
+    p.add_argument(
+        "--faults",
+        metavar="NAME",
+        help="inject a named fault set (`tcc-study faults --list`) on top of the scenario's own faults",
     )
     p.add_argument("--no-tester", action="store_true", help="do not play the tester (no slip requests)")
     p.add_argument("--no-truth", action="store_true", help="do not send the debug truth frames")
@@ -114,6 +120,14 @@ def main(argv: Sequence[str] | None = None) -> int:
                 raise ConfigError(f"--{name.replace('_', '-')} must be a finite number")
         contract = Contract(args.dbc)
         scenario = load_scenario(args.scenario, args.duration)
+        faults = fault_set(args.faults).specs if args.faults else ()
+        if args.mode == "lockstep":
+            withheld = sorted({str(f.get("kind")) for f in (*scenario.faults, *faults)} & SPEED_FRAME_REMOVERS)
+            if withheld:
+                raise ConfigError(
+                    f"faults {', '.join(withheld)} withhold speed frames, which clock a lockstep TCU in another "
+                    "process; run them with `tcc-study run` (one process) or --mode realtime"
+                )
         config = EmulatorConfig(
             scenario=scenario,
             level_pct=args.level,
@@ -122,6 +136,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             torque_signal_error_pct=args.torque_signal_error,
             play_tester=not args.no_tester,
             send_truth=not args.no_truth,
+            faults=faults,
         )
         emu = EmulatorCore(config, contract)
         if args.log:

@@ -13,6 +13,16 @@ Physics of the errors (design notes §2)
   completed period, held between edges (zero-order hold), so it lags.
 * No edge for ``timeout`` s reads as 0 speed (a real capture unit's stall detection).
 
+Faults (set at run time with :meth:`ReluctorSensor.set_faults`, for fault injection)
+-----------------------------------------------------------------------------------
+* Missing teeth (a broken tooth, or debris that bridges a gap): those edges never come.  The capture
+  unit does not know, so it credits the next edge with one nominal pitch over twice the time: one or
+  more samples read about half the speed, once per revolution.
+* Open circuit (sensor dropout): no edges at all.  The unit keeps reporting its last period until its
+  stall ``timeout``, then 0 -- the held value before the 0 is what a real one does too.
+* Extra edges (a tooth-count glitch: ignition or solenoid interference): a spurious edge halfway through
+  a tooth period, counted as a tooth, makes the next periods read about double the speed.
+
 Pure object: the plant calls :meth:`advance` with the shaft angle/speed at both ends of each step.
 """
 
@@ -74,7 +84,25 @@ class ReluctorSensor:
         for i, k in enumerate(present):
             prev = present[i - 1] if i > 0 else present[-1] - n
             self._pitches.append(k - prev)
+        self.set_faults()
         self.reset()
+
+    def set_faults(self, missing_teeth: frozenset[int] = frozenset(), open_circuit: bool = False) -> None:
+        """Active faults: ``missing_teeth`` are indices of the wheel's present teeth (0 .. edges-1) whose
+        edges never come; ``open_circuit`` suppresses every edge.  Counters keep running."""
+        bad = [k for k in missing_teeth if not 0 <= k < len(self._edges)]
+        if bad:
+            raise ConfigError(f"reluctor: tooth indices {bad} outside 0..{len(self._edges) - 1}")
+        self.missing_teeth = frozenset(missing_teeth)
+        self.open_circuit = open_circuit
+
+    def add_spurious_edge(self) -> None:
+        """One spurious edge halfway through the next tooth period (a tooth-count glitch)."""
+        self._spurious_pending = True
+
+    @property
+    def teeth_present(self) -> int:
+        return len(self._edges)
 
     def reset(self, angle: float = 0.0, time: float = 0.0) -> None:
         self._rev = math.floor(angle / TWO_PI)
@@ -88,6 +116,9 @@ class ReluctorSensor:
         self._last_edge_time = time
         self.speed = 0.0
         self.edges_seen = 0
+        self.edges_suppressed = 0
+        self.edges_added = 0
+        self._spurious_pending = False
 
     def _next_edge_angle(self) -> float:
         return self._rev * TWO_PI + self._edges[self._idx]
@@ -119,19 +150,30 @@ class ReluctorSensor:
             if p.timer_resolution > 0.0:
                 t_edge = math.floor(t_edge / p.timer_resolution) * p.timer_resolution
             pitches = self._pitches[self._idx] if p.handle_gap else 1
-            self._times.append(t_edge)
-            self._angles.append(pitches * TWO_PI / p.teeth)
-            self._last_edge_time = t_edge
-            self.edges_seen += 1
-            if len(self._times) >= 2:
-                span = self._times[-1] - self._times[0]
-                angle = sum(list(self._angles)[1:])
-                if span > 0.0:
-                    self.speed = angle / span
+            if self.open_circuit or self._idx in self.missing_teeth:
+                self.edges_suppressed += 1
+            else:
+                if self._spurious_pending and self.edges_seen:
+                    self._spurious_pending = False
+                    self.edges_added += 1
+                    self._record(0.5 * (self._last_edge_time + t_edge), pitches)
+                self._record(t_edge, pitches)
             self._idx += 1
             if self._idx == len(self._edges):
                 self._idx = 0
                 self._rev += 1
+
+    def _record(self, t_edge: float, pitches: int) -> None:
+        """A captured edge, credited with ``pitches`` nominal tooth pitches since the previous one."""
+        self._times.append(t_edge)
+        self._angles.append(pitches * TWO_PI / self.params.teeth)
+        self._last_edge_time = t_edge
+        self.edges_seen += 1
+        if len(self._times) >= 2:
+            span = self._times[-1] - self._times[0]
+            angle = sum(list(self._angles)[1:])
+            if span > 0.0:
+                self.speed = angle / span
 
     def sample(self, t: float) -> float:
         """Speed (rad/s) the capture unit reports at time ``t``: last periods, or 0 after a stall."""

@@ -3,15 +3,22 @@
 Pure object with the same node interface as the TCU (``on_frame(msg, now)``, ``tick(now)``).  It holds
 the last valid pressure command for ``command_timeout`` and then releases the clutch on its own, as a
 real TCC hydraulic circuit does when the solenoid is no longer driven.
+
+Faults (the scenario's ``faults`` list plus ``EmulatorConfig.faults``) are applied here, where a HIL
+rig injects them: sensor kinds inside the reluctor model, frame kinds to the frames this node sends
+(:mod:`plant_emulator.faults`).
 """
 
 from __future__ import annotations
 
 import math
+from collections import Counter
 from dataclasses import dataclass, field
+from typing import Any
 
 import can
 
+from plant_emulator.faults import Injector, SensorFaults, split_specs
 from plant_emulator.plant import Plant, PlantConfig, perturbed
 from plant_emulator.scenario import Scenario, load_scenario
 from tcu.codec import Classification, Contract, Receiver, Transmitter
@@ -32,6 +39,8 @@ class EmulatorConfig:
     command_timeout: float = 0.05
     tick: float = 1e-3
     nominal: NominalModel = field(default_factory=NominalModel)
+    faults: tuple[dict[str, Any], ...] = ()
+    """Fault specs applied in addition to the scenario's (e.g. a named fault set's)."""
 
     def __post_init__(self) -> None:
         for name in ("level_pct", "mismatch_pct", "torque_signal_error_pct", "command_timeout", "tick"):
@@ -72,6 +81,8 @@ class EmulatorCore:
         spec = contract.spec
         self._torque_every = max(1, round(spec("ENGINE_TORQUE").cycle_time / config.tick))
         self._tester_every = max(1, round(spec("TESTER_REQUEST").cycle_time / config.tick))
+        self.fault_specs = (*config.scenario.faults, *config.faults)
+        self._sensor_specs, self._frame_specs = split_specs(self.fault_specs)
         self.reset()
 
     def reset(self) -> None:
@@ -84,6 +95,17 @@ class EmulatorCore:
         self._timed_out = False
         self._last_request: tuple[float, float] | None = None
         self._tester_sent = -(10**9)
+        sensors = {"pump": self.plant.pump_sensor, "turbine": self.plant.turbine_sensor}
+        self.sensor_faults = SensorFaults(self._sensor_specs, sensors)
+        self.injector = Injector(self.contract, self._frame_specs, self.config.seed) if self._frame_specs else None
+
+    @property
+    def injected(self) -> Counter[str]:
+        """Faults injected so far, by kind."""
+        total = Counter(self.sensor_faults.injected)
+        if self.injector is not None:
+            total.update(self.injector.injected)
+        return total
 
     @property
     def finished(self) -> bool:
@@ -122,6 +144,7 @@ class EmulatorCore:
         sc = cfg.scenario
         pressure = self._hydraulic_command(now)
         torque_override = sc.engine_torque(now) if sc.engine_torque is not None else None
+        self.sensor_faults.apply(now)
         truth = self.plant.step(dt, pressure, torque_override)
         t_sim = truth.time
         frames: list[can.Message] = []
@@ -181,4 +204,4 @@ class EmulatorCore:
             )
         )
         self.k += 1
-        return frames
+        return frames if self.injector is None else self.injector.emulator(frames, now)

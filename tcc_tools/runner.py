@@ -12,13 +12,13 @@ import itertools
 import math
 import os
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import can
 
+from plant_emulator.faults import fault_set
 from plant_emulator.plant import PlantDivergedError
 from plant_emulator.scenario import load_scenario
 from plant_emulator.service import EmulatorConfig, EmulatorCore
@@ -33,9 +33,6 @@ from tcu.scheduler import TickStats, deliver, send_all
 from tcu.service import TcuConfig, TcuCore
 
 _run_ids = itertools.count()
-
-FrameHook = Callable[[list[can.Message], float], list[can.Message]]
-"""Takes the frames a node is about to send at time t; returns what reaches the bus (fault injection)."""
 
 
 @dataclass(frozen=True)
@@ -78,6 +75,7 @@ class _Feed(can.Listener):
 
 def build_nodes(spec: RunSpec, contract: Contract) -> tuple[TcuCore, EmulatorCore]:
     scenario = load_scenario(spec.scenario, spec.duration)
+    faults = fault_set(spec.faults).specs if spec.faults is not None else ()
     cancellation: Cancellation = "pinv" if spec.cancellation == "pinv" else "steady"
     tcu = TcuCore(TcuConfig(controller=spec.controller, control=ControllerConfig(cancellation=cancellation)), contract)
     emu = EmulatorCore(
@@ -87,6 +85,7 @@ def build_nodes(spec: RunSpec, contract: Contract) -> tuple[TcuCore, EmulatorCor
             seed=spec.seed,
             mismatch_pct=spec.mismatch_pct,
             torque_signal_error_pct=spec.torque_signal_error_pct,
+            faults=faults,
         ),
         contract,
     )
@@ -97,19 +96,11 @@ def run_closed_loop(
     spec: RunSpec,
     trace: str | Path | None = None,
     contract: Contract | None = None,
-    emulator_hook: FrameHook | None = None,
-    tcu_hook: FrameHook | None = None,
     keep_nodes: bool = False,
 ) -> RunResult:
     """Run ``spec`` to the end of its scenario; return the metric set (and the recorded arrays)."""
     contract = contract or Contract()
     tcu, emu = build_nodes(spec, contract)
-    injector = fault_set = None
-    if spec.faults is not None:
-        from tcc_tools.faults import fault_hooks
-
-        injector, fault_set = fault_hooks(spec.faults, spec.seed, contract)
-        emulator_hook, tcu_hook = injector.emulator, injector.tcu
     channel = f"tcc-run-{os.getpid()}-{next(_run_ids)}"
     buses = [can.Bus(interface="virtual", channel=channel, preserve_timestamps=True) for _ in range(2)]
     tcu_bus, emu_bus = buses
@@ -133,15 +124,11 @@ def run_closed_loop(
                 diverged_at = now  # the metrics then cover the run up to here
                 n_ticks = k
                 break
-            if emulator_hook is not None:
-                frames = emulator_hook(frames, now)
             send_all(emu_bus, emu, frames, now, listeners)
             deliver(tcu_bus, tcu, now, timestamp=now)
             t0 = time.perf_counter()
             out = tcu.tick(now)
             stats.add(time.perf_counter() - t0)
-            if tcu_hook is not None:
-                out = tcu_hook(out, now)
             send_all(tcu_bus, tcu, out, now, listeners)
         final = tcu.shutdown_frames(n_ticks * period)
         send_all(tcu_bus, tcu, final, n_ticks * period, listeners)
@@ -167,12 +154,14 @@ def run_closed_loop(
     metrics["realtime_factor"] = (n_ticks * period) / wall if wall > 0 else math.nan
     metrics["failsafe_entries"] = tcu.counters.failsafe_entries
     metrics["plant_diverged_at_s"] = diverged_at
-    if injector is not None and fault_set is not None:
+    if spec.faults is not None or emu.fault_specs:
+        expected = spec.faults is not None and fault_set(spec.faults).failsafe_expected
         metrics["faults"] = spec.faults
-        metrics["injected_faults"] = dict(injector.injected)
+        metrics["injected_faults"] = dict(emu.injected)
         entries = tcu.counters.failsafe_entries
-        metrics["false_failsafe_events"] = max(0, entries - 1) if fault_set.failsafe_expected else entries
-        metrics["failsafe_reaction_ms"] = _reaction_ms(data, injector.sensor_stop_at)
+        metrics["false_failsafe_events"] = max(0, entries - 1) if expected else entries
+        onset = min((float(f.get("start", 0.0)) for f in emu.fault_specs), default=None) if expected else None
+        metrics["failsafe_reaction_ms"] = _reaction_ms(data, onset)
         metrics["frames_received_by_tcu"] = sum(tcu.rx.counts.values())
         metrics["implausible_samples"] = tcu.counters.implausible_samples
     metrics["rejected_frames"] = {c.name: n for c, n in tcu.rx.counts.items() if c.rejected and n}
@@ -180,7 +169,8 @@ def run_closed_loop(
 
 
 def _reaction_ms(data: dict[str, Any], stop_at: float | None) -> float:
-    """Sensor loss to zero commanded pressure, ms (NaN without a sensor stop or without a reaction)."""
+    """Fault onset (sensor loss, for ``sensor-stop``) to zero commanded pressure, ms; NaN for fault sets
+    that should not drive the safe state, or without a reaction."""
     if stop_at is None:
         return math.nan
     t, p = data["t"], data["pressure_cmd_kpa"]

@@ -108,7 +108,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def cmd_inject(args: argparse.Namespace) -> int:
-    from tcc_tools.faults import run_injector_node
+    from plant_emulator.faults import run_injector_node
     from tcu.bus import open_bus
     from tcu.codec import Contract
 
@@ -126,7 +126,7 @@ def cmd_inject(args: argparse.Namespace) -> int:
 
 
 def cmd_faults(args: argparse.Namespace) -> int:
-    from tcc_tools.faults import FAULT_SETS
+    from plant_emulator.faults import FAULT_SETS
 
     for name, fs in FAULT_SETS.items():
         print(f"{name:<14} {fs.description}")

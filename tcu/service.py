@@ -19,7 +19,12 @@ Plausibility rules (documented; constants in :class:`TcuConfig`):
 * turbine faster than pump by more than ``max_reverse_slip_rpm`` (drive: the pump drives the turbine);
 * a speed step larger than ``max_accel`` x dt between two samples (a tooth-count glitch): the sample is
   replaced by the previous one and counted; ``implausible_after`` in a row latch the fault;
-* a speed of 0 while the other shaft turns faster than ``dropout_rpm`` (sensor dropout).
+* a speed of 0 while the other shaft turns faster than ``dropout_rpm`` (sensor dropout);
+* a speed value unchanged, to the last bit, for ``stale_after`` while above ``stale_min_rpm`` (a value
+  frozen behind a valid counter and CRC, which E2E cannot see).  A tone wheel's pitch errors and timer
+  quantization, and the engine's firing pulses, move a turning shaft's reading by several 0.25-RPM
+  steps every sample; a wheel with N teeth gives a new period every 60/(N n) s, so ``stale_min_rpm``
+  must keep that well below ``stale_after`` (12 teeth at 300 RPM: 17 ms).
 """
 
 from __future__ import annotations
@@ -32,6 +37,7 @@ from dataclasses import dataclass, field
 import can
 
 from tcu.codec import Classification, Contract, Receiver, Transmitter, ValidityPolicy
+from tcu.controllers.estimators import FirstOrderFilter
 from tcu.controllers.slip import CONTROLLERS, ControllerConfig, SlipController, make_slip_controller
 from tcu.errors import ConfigError
 from tcu.faults import FAILSAFE_CAUSES, Fault
@@ -64,7 +70,17 @@ class TcuConfig:
     release_rate: float = 60e5
     """OPEN / FAIL_SAFE pressure ramp to zero, Pa/s (60 bar/s: 1.7 bar lock pressure gone in 28 ms)."""
     entry_margin: float = 100.0 * RAD_S_PER_RPM
-    """ENGAGING hands over to SLIP once slip < target + this, rad/s."""
+    """ENGAGING hands over to SLIP once the predicted slip < target + this, rad/s."""
+    entry_lead: float = 0.05
+    """ENGAGING predicts the slip this far ahead (s) from its filtered rate of change, to hand over before
+    the apply pressure, which lags its command by the circuit's response time, pulls the slip through the
+    target.  A calibration of the TCU's own hydraulics, not of the plant: about twice the apply circuit's
+    lag plus dead time."""
+    entry_target_rate: float = 400.0 * RAD_S_PER_RPM
+    """On entering SLIP the controller's target starts at the measured slip and moves to the tester's at
+    this rate, rad/s^2 (400 RPM/s): a reference ramp instead of a step of up to ``entry_margin``, which
+    drove every controller's proportional action into a pressure jump and the slip through its target
+    (measured before: 20-50 RPM below the target, i.e. down to lock-up, in the 0.5 s after entry)."""
     entry_pressure_max: float = 4e5
     """ENGAGING also hands over at this pressure, Pa, whatever the slip."""
     recovery_time: float = 0.1
@@ -74,6 +90,9 @@ class TcuConfig:
     """Largest plausible shaft acceleration, rad/s^2 (firing pulses reach ~500 rad/s^2)."""
     implausible_after: int = 3
     dropout_rpm: float = 300.0
+    stale_after: float = 0.05
+    """A speed value unchanged this long (s) above ``stale_min_rpm`` is implausible (frozen)."""
+    stale_min_rpm: float = 300.0
     nominal: NominalModel = field(default_factory=NominalModel)
     control: ControllerConfig = field(default_factory=ControllerConfig)
     policy: ValidityPolicy = field(default_factory=ValidityPolicy)
@@ -86,11 +105,15 @@ class TcuConfig:
             "engage_rate",
             "release_rate",
             "entry_margin",
+            "entry_lead",
+            "entry_target_rate",
             "entry_pressure_max",
             "recovery_time",
             "max_reverse_slip_rpm",
             "max_accel",
             "dropout_rpm",
+            "stale_after",
+            "stale_min_rpm",
         ):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
@@ -109,6 +132,8 @@ class TcuCounters:
     failsafe_causes: dict[str, int] = field(default_factory=dict)
     """Fail-safe entries by the fault flag(s) that caused them."""
     implausible_samples: int = 0
+    stale_samples: int = 0
+    """Samples rejected because a speed value stopped changing (a subset of ``implausible_samples``)."""
     foreign_commands: int = 0
     tx_failures: int = 0
 
@@ -143,6 +168,8 @@ class TcuCore:
         self._healthy_since: float | None = None
         self._last_speeds: tuple[float, float] | None = None
         self._implausible_run = 0
+        self._raw_speeds: tuple[float, float] = (math.nan, math.nan)
+        self._changed_at: tuple[float, float] = (0.0, 0.0)
         self._bus_error_until = -math.inf
         self._send_failures: deque[float] = deque(maxlen=20)
         self.omega_p = 0.0
@@ -150,6 +177,10 @@ class TcuCore:
         self.slip_target = self.config.slip_target or 0.0
         self.controller.stage.reset(0.0)
         self.bus_error_hold = 0.05
+        self._slip_filter = FirstOrderFilter(self.ENTRY_FILTER_POLE)
+        self._slip_rate_filter = FirstOrderFilter(self.ENTRY_FILTER_POLE)
+        self._engage_slip = math.nan
+        self._entry_target: float | None = None
 
     # -- receive ---------------------------------------------------------------------------------------
     def on_frame(self, msg: can.Message, now: float) -> Classification:
@@ -175,7 +206,18 @@ class TcuCore:
         self.counters.overruns += missed
 
     # -- helpers ---------------------------------------------------------------------------------------
-    def _read_speeds(self, dt: float) -> bool:
+    def _is_stale(self, raw: tuple[float, float], now: float) -> bool:
+        """Whether a speed value (RPM, as sent) has not changed for ``stale_after`` while turning."""
+        cfg = self.config
+        changed = tuple(
+            now if r != last else t for r, last, t in zip(raw, self._raw_speeds, self._changed_at, strict=True)
+        )
+        self._raw_speeds, self._changed_at = raw, (changed[0], changed[1])
+        return any(
+            r > cfg.stale_min_rpm and now - t >= cfg.stale_after - 1e-9 for r, t in zip(raw, changed, strict=True)
+        )
+
+    def _read_speeds(self, dt: float, now: float) -> bool:
         """Update ``omega_p/omega_t`` from a fresh speed frame; return plausibility of the sample."""
         st = self._speed
         if not st.fresh:
@@ -193,6 +235,9 @@ class TcuCore:
         dropout = cfg.dropout_rpm * RAD_S_PER_RPM
         if (wp <= 0.0 and wt > dropout) or (wt <= 0.0 and wp > dropout):
             ok = False
+        if self._is_stale((v["PumpSpeed"], v["TurbineSpeed"]), now):
+            ok = False
+            self.counters.stale_samples += 1
         if self._last_speeds is not None and dt > 0:
             limit = cfg.max_accel * max(dt, cfg.tick)
             lp, lt = self._last_speeds
@@ -226,6 +271,32 @@ class TcuCore:
         target = cfg.slip_target if cfg.slip_target is not None else st.values["SlipTargetRequest"] * RAD_S_PER_RPM
         return enabled, target
 
+    ENTRY_FILTER_POLE = 2 * math.pi * 10.0
+    """rad/s: the slip and its rate are low-passed at 10 Hz while engaging, below the 40-50 Hz firing ripple."""
+
+    def _predicted_entry_slip(self, slip: float, dt: float) -> float:
+        """Slip ``entry_lead`` s ahead, from the low-passed slip and its low-passed rate (rad/s)."""
+        lp, rate = self._slip_filter, self._slip_rate_filter
+        p = self.ENTRY_FILTER_POLE
+        if math.isnan(self._engage_slip):
+            lp.reset(p * slip)
+            rate.reset(0.0)
+            self._engage_slip = slip
+        prev = lp.y
+        lp.step(p * slip, dt)
+        rate.step(p * (lp.y - prev) / dt, dt)
+        return lp.y + rate.y * self.config.entry_lead
+
+    def _reference(self, target: float, dt: float) -> float:
+        """The controller's slip target (rad/s): the entry ramp from the slip at hand-over, then the tester's."""
+        ramp = self._entry_target
+        if ramp is None:
+            return target
+        step = self.config.entry_target_rate * dt
+        ramp = max(target, ramp - step) if ramp > target else min(target, ramp + step)
+        self._entry_target = None if ramp == target else ramp
+        return ramp
+
     def _enter_failsafe(self, causes: Fault) -> None:
         self.state = TccState.FAIL_SAFE
         c = self.counters
@@ -243,7 +314,7 @@ class TcuCore:
         self.last_time = now
         self.counters.ticks += 1
         self.rx.update(now)
-        plausible = self._read_speeds(dt)
+        plausible = self._read_speeds(dt, now)
         faults = self.faults & Fault.FOREIGN_COMMAND
         if not self._speed.valid:
             faults |= Fault.SENSOR_INVALID
@@ -280,14 +351,17 @@ class TcuCore:
             out = stage.ramp_to(0.0, cfg.release_rate, dt)
         elif self.state == TccState.OPEN:  # enabled and healthy
             self.state = TccState.ENGAGING
+            self._engage_slip = math.nan
             out = stage.ramp_to(max(stage.pressure, stage.p_stroke), cfg.release_rate, dt)
         elif self.state == TccState.ENGAGING:
             out = stage.ramp_to(cfg.entry_pressure_max, cfg.engage_rate, dt, floor=stage.p_stroke)
-            if slip < target + cfg.entry_margin or stage.pressure >= cfg.entry_pressure_max - 1.0:
+            predicted = self._predicted_entry_slip(slip, dt)
+            if predicted < target + cfg.entry_margin or stage.pressure >= cfg.entry_pressure_max - 1.0:
                 self.state = TccState.SLIP
+                self._entry_target = slip
                 self.controller.reset(self.omega_p, self.omega_t, stage.pressure, engine_torque)
         else:  # SLIP
-            rec = self.controller.step(self.omega_p, self.omega_t, target, engine_torque, dt)
+            rec = self.controller.step(self.omega_p, self.omega_t, self._reference(target, dt), engine_torque, dt)
             faults |= rec.faults
             if rec.faults & Fault.CONTROLLER_NONFINITE:
                 self._enter_failsafe(Fault.CONTROLLER_NONFINITE)

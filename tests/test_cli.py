@@ -14,6 +14,9 @@ CASES = [
     (["tcu", "--interface", "virtual", "--log", "/nonexistent/x.log"], "folder"),
     (["plant-emulator", "--level", "nan"], "--level"),
     (["plant-emulator", "--scenario", "no-such-scenario"], "neither a built-in"),
+    (["plant-emulator", "--faults", "no-such-set"], "unknown fault set"),
+    (["plant-emulator", "--interface", "virtual", "--mode", "lockstep", "--faults", "loss10"], "clock a lockstep"),
+    (["tcc-study", "run", "--faults", "no-such-set"], "unknown fault set"),
     (["tcc-study", "run", "--level", "inf"], "--level"),
     (["tcc-study", "run", "--mismatch", "150"], "mismatch"),
 ]

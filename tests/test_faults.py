@@ -1,6 +1,9 @@
 """Fault injection on the virtual bus (lockstep), each with its pass criterion stated."""
 
+import json
 import random
+import re
+from pathlib import Path
 
 import can
 import numpy as np
@@ -81,12 +84,84 @@ def test_sensor_dropout_to_zero_drives_the_safe_state():
     assert m["failsafe_entries"] == 1 and m["false_failsafe_events"] == 0
 
 
-def test_stale_values_behind_a_valid_counter_are_not_detected():
-    """A known gap, pinned so that it is visible: E2E cannot see frozen content, and no signal-level
-    plausibility rule catches a frozen slip within 0.5 s."""
-    m = run("stale", level=10.0).metrics
+def test_stale_values_behind_a_valid_counter_drive_the_safe_state():
+    """Pass: frozen values (valid counter and CRC, so E2E sees nothing) are caught by the stale rule:
+    one fail-safe entry, at most 80 ms after the values froze, and no lock-up."""
+    res = run("stale", level=10.0)
+    m = res.metrics
+    print(f"stale: failsafe_reaction_ms = {m['failsafe_reaction_ms']:.0f}")
     assert m["injected_faults"]["stale"] == 500
-    assert m["rejected_frames"] == {} and m["failsafe_entries"] == 0
+    assert m["rejected_frames"] == {} and m["failsafe_entries"] == 1 and m["false_failsafe_events"] == 0
+    assert res.tcu is not None and res.tcu.counters.stale_samples > 0
+    assert m["failsafe_reaction_ms"] <= 80.0 and m["lockup_events"] == 0
+
+
+def test_missing_teeth_in_the_reluctor_are_held_without_failsafe():
+    """Pass: two broken teeth on the turbine wheel (the plant's reluctor model, not the frames): every
+    revolution's low readings are rejected as implausible steps and counted; no fail-safe, no lock-up,
+    tracking no worse than 0.5 RPM over the fault-free run."""
+    base = run_closed_loop(RunSpec(controller="idobc", level_pct=10.0, seed=0)).metrics
+    res = run("missing-teeth", level=10.0)
+    m = res.metrics
+    revolutions = m["injected_faults"]["missing_teeth"] / 2
+    print(f"missing-teeth: {revolutions:.0f} revolutions, {m['implausible_samples']} implausible samples")
+    assert revolutions > 80  # 5 s at ~1300 RPM
+    assert m["implausible_samples"] >= revolutions  # each missing edge spoils at least one sample
+    assert m["failsafe_entries"] == 0 and m["lockup_events"] == 0
+    assert m["tracking_rms_rpm"] < base["tracking_rms_rpm"] + 0.5
+
+
+def test_reluctor_open_circuit_drives_the_safe_state():
+    """Pass: the turbine sensor goes open: its capture unit holds the last period for its 50 ms stall
+    timeout, then reads 0; the TCU reaches zero pressure within 80 ms of the open circuit, no lock-up."""
+    m = run("sensor-open", level=10.0).metrics
+    print(f"sensor-open: failsafe_reaction_ms = {m['failsafe_reaction_ms']:.0f}")
+    assert m["injected_faults"]["sensor_open"] > 0
+    assert m["failsafe_entries"] == 1 and m["false_failsafe_events"] == 0
+    assert m["failsafe_reaction_ms"] <= 80.0 and m["lockup_events"] == 0
+
+
+def test_spurious_reluctor_edges_are_held_and_counted():
+    """Pass: a spurious crank-wheel edge every 0.25 s from 5 s: 20 injected; the TCU rejects the
+    readings they spoil (some fall between two samples and spoil none), no fail-safe, no lock-up."""
+    m = run("tooth-glitch", level=10.0).metrics
+    assert m["injected_faults"]["tooth_glitch"] == 20
+    assert 10 <= m["implausible_samples"] <= 2 * 20
+    assert m["failsafe_entries"] == 0 and m["lockup_events"] == 0
+
+
+def test_faults_in_a_scenario_file_are_applied(tmp_path):
+    """The scenario format carries faults too: a file with a sensor and a frame fault injects both."""
+    raw = json.loads((Path(__file__).parents[1] / "plant_emulator" / "scenarios" / "cruise.json").read_text())
+    raw["faults"] = [
+        {"kind": "missing_teeth", "sensor": "turbine", "teeth": [3], "start": 2.0},
+        {"kind": "corrupt", "pct": 1.0, "start": 2.0},
+    ]
+    path = tmp_path / "faulty.json"
+    path.write_text(json.dumps(raw))
+    m = run_closed_loop(RunSpec(controller="ddobc", level_pct=0.0, seed=2, scenario=str(path))).metrics
+    assert m["injected_faults"]["missing_teeth"] > 0 and m["injected_faults"]["corrupt"] > 0
+    assert m["rejected_frames"] == {"WRONG_CRC": m["injected_faults"]["corrupt"]}
+    assert m["failsafe_entries"] == 0 and m["lockup_events"] == 0
+
+
+@pytest.mark.parametrize(
+    ("spec", "needle"),
+    [
+        ({"kind": "teleport"}, "unknown fault kind 'teleport'"),
+        ({"kind": "missing_teeth", "sensor": "cam"}, "sensor must be one of"),
+        ({"kind": "missing_teeth", "teeth": [99]}, "outside 0..39"),
+        ({"kind": "drop", "pct": float("nan")}, "'pct' must be a finite number"),
+    ],
+)
+def test_bad_fault_specs_are_config_errors(spec, needle):
+    from plant_emulator.scenario import load_scenario
+    from plant_emulator.service import EmulatorConfig, EmulatorCore
+    from tcu.codec import Contract
+    from tcu.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=re.escape(needle)):
+        EmulatorCore(EmulatorConfig(scenario=load_scenario("cruise"), faults=(spec,)), Contract())
 
 
 def test_bus_off_indications_drive_the_safe_state():

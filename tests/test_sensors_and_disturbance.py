@@ -63,6 +63,55 @@ def test_missing_tooth_gap_is_handled():
     assert np.min(bad) < 600  # a naive capture unit reads the gap as a third of the speed
 
 
+def spin_with(sensor: ReluctorSensor, rpm: float, t0: float, seconds: float, dt: float = 1e-4) -> np.ndarray:
+    w = rpm * RPM
+    out = []
+    for k in range(round(seconds / dt)):
+        a, b = t0 + k * dt, t0 + (k + 1) * dt
+        sensor.advance(a, w * a, w, b, w * b, w)
+        out.append((b, sensor.sample(b)))
+    return np.array(out)
+
+
+def test_a_missing_tooth_reads_half_speed_once_per_revolution():
+    s = ReluctorSensor(ReluctorParams(teeth=40, pitch_error_std=0.0), seed=0)
+    s.reset(0.0, 0.0)
+    clean = spin_with(s, 1200, 0.0, 0.1)
+    s.set_faults(missing_teeth=frozenset({5}))
+    faulty = spin_with(s, 1200, 0.1, 0.5)  # 10 revolutions at 1200 RPM
+    assert np.max(np.abs(clean[clean[:, 0] > 0.01, 1] / RPM - 1200)) < 2.0
+    low = faulty[:, 1] / RPM < 700
+    starts = np.flatnonzero(low[1:] & ~low[:-1])
+    assert s.edges_suppressed == 10 and len(starts) == 10  # one dip per revolution
+    assert np.allclose(faulty[low, 1] / RPM, 600, atol=2.0)  # one pitch credited over two periods
+
+
+def test_an_open_circuit_holds_the_last_period_then_reads_zero():
+    p = ReluctorParams(teeth=40, pitch_error_std=0.0, timeout=0.05)
+    s = ReluctorSensor(p, seed=0)
+    s.reset(0.0, 0.0)
+    spin_with(s, 1200, 0.0, 0.1)
+    s.set_faults(open_circuit=True)
+    out = spin_with(s, 1200, 0.1, 0.1)
+    held = out[out[:, 0] < 0.1 + p.timeout - 1e-3, 1] / RPM
+    assert np.allclose(held, 1200, atol=2.0)  # the capture unit still reports its last period
+    assert np.all(out[out[:, 0] > 0.1 + p.timeout + 1.25e-3, 1] == 0.0)
+    s.set_faults()
+    back = spin_with(s, 1200, 0.2, 0.05)
+    assert abs(back[-1, 1] / RPM - 1200) < 2.0
+
+
+def test_a_spurious_edge_reads_as_a_speed_spike():
+    s = ReluctorSensor(ReluctorParams(teeth=60, pitch_error_std=0.0), seed=0)
+    s.reset(0.0, 0.0)
+    spin_with(s, 1500, 0.0, 0.05)
+    s.add_spurious_edge()
+    out = spin_with(s, 1500, 0.05, 0.01)
+    assert s.edges_added == 1
+    assert np.max(out[:, 1]) / RPM == pytest.approx(3000, abs=10)  # half a period counted as a tooth
+    assert abs(out[-1, 1] / RPM - 1500) < 3.0
+
+
 def test_firing_frequency_in_the_pump_speed_spectrum():
     plant = Plant(PlantConfig(initial_pump_rpm=1500, seed=2))
     wp = []

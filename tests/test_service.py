@@ -15,7 +15,10 @@ class Feeder:
     def __init__(self, contract):
         self.tx = Transmitter(contract, ["SPEED_SENSORS", "ENGINE_TORQUE", "TESTER_REQUEST"])
 
-    def frames(self, pump=1500.0, turbine=1450.0, enable=1.0, target=50.0, torque=True):
+    def frames(self, now=0.0, pump=1500.0, turbine=1450.0, enable=1.0, target=50.0, torque=True, ripple=True):
+        if ripple:  # what real wheels read: firing ripple and pitch errors move every sample (RPM)
+            pump += 3.0 * math.sin(2 * math.pi * 45 * now)
+            turbine += 1.0 * math.sin(2 * math.pi * 45 * now + 1.0)
         out = [
             self.tx.frame(
                 "SPEED_SENSORS",
@@ -32,7 +35,7 @@ def run(core, feeder, seconds, t0=0.0, **kw):
     sent = []
     for k in range(round(seconds / 1e-3)):
         now = t0 + k * 1e-3
-        for f in feeder.frames(**kw):
+        for f in feeder.frames(now, **kw):
             core.on_frame(f, now)
         sent.extend((now, m) for m in core.tick(now))
     return sent
@@ -69,7 +72,7 @@ def test_sensor_stop_reaches_zero_pressure_within_80ms_and_recovers_without_step
     zero_at = None
     for k in range(200):
         now = t_loss + k * 1e-3
-        for f in feeder.frames()[1:]:
+        for f in feeder.frames(now)[1:]:
             core.on_frame(f, now)
         core.tick(now)
         if zero_at is None and core.pressure == 0.0:
@@ -95,6 +98,32 @@ def test_implausible_speeds_are_held_then_latched(contract):
     assert core.state != TccState.FAIL_SAFE
     run(core, feeder, 0.005, t0=0.201, pump=1400, turbine=1700)  # turbine 300 RPM faster than pump
     assert core.faults & Fault.IMPLAUSIBLE_SENSOR and core.state == TccState.FAIL_SAFE
+
+
+def test_frozen_speed_values_behind_valid_frames_are_implausible(contract):
+    """Pass: valid frames whose speed values stop changing (stale) drive FAIL_SAFE after stale_after
+    (50 ms) above stale_min_rpm; a shaft at rest reading a constant 0 is not stale."""
+    cfg = TcuConfig(controller="idobc", always_enabled=True, slip_target=50 * math.pi / 30)
+    core = TcuCore(cfg, contract)
+    feeder = Feeder(contract)
+    run(core, feeder, 0.3)
+    assert core.state == TccState.SLIP and core.counters.stale_samples == 0
+    frozen_at = 0.3
+    detected = None
+    for k in range(100):
+        now = frozen_at + k * 1e-3
+        for f in feeder.frames(now, pump=1503.0, turbine=1451.0, ripple=False):
+            core.on_frame(f, now)
+        core.tick(now)
+        if detected is None and core.state == TccState.FAIL_SAFE:
+            detected = now
+    assert detected is not None and core.faults & Fault.IMPLAUSIBLE_SENSOR
+    print(f"stale values: FAIL_SAFE {(detected - frozen_at) * 1e3:.0f} ms after the values froze")
+    # stale_after, then implausible_after samples in a row latch the fault
+    assert cfg.stale_after <= detected - frozen_at <= cfg.stale_after + cfg.implausible_after * 1e-3 + 1e-9
+    at_rest = TcuCore(TcuConfig(controller="pi"), contract)
+    run(at_rest, feeder, 0.3, pump=0.0, turbine=0.0, enable=0.0, ripple=False)
+    assert at_rest.counters.stale_samples == 0 and at_rest.counters.implausible_samples == 0
 
 
 def test_foreign_command_frame_is_flagged(contract):

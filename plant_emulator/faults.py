@@ -1,27 +1,36 @@
-"""Fault injection between the nodes and the bus: named fault sets for ``tcc-study run --faults NAME``.
+"""Fault injection in the emulator: named fault sets (``tcc-study run --faults NAME``, ``plant-emulator
+--faults NAME``) and the scenario file's ``"faults": [...]`` list, both made of the same specs
+(``{"kind": ..., "start": s, "end": s, ...}``).  The :class:`~plant_emulator.service.EmulatorCore` applies
+them: sensor kinds inside the plant's reluctor model (:class:`SensorFaults`), frame kinds to the frames it
+is about to send (:class:`Injector`).  Both are pure and seeded, and count what they injected by kind.
 
-An :class:`Injector` is a pure, seeded transformation of the frames a node is about to send at time t
-(see :data:`tcc_tools.runner.FrameHook`); it counts what it injected by kind.  The scenario format keeps
-``"faults": [...]`` for the same specs (``{"kind": ..., "start": s, "end": s, ...}``).
-
-Kinds: ``drop`` (random % of the listed messages, plus bursts of consecutive frames), ``sensor_stop``
+Frame kinds: ``drop`` (random % of the listed messages, plus bursts of consecutive frames), ``sensor_stop``
 (no speed frames in [start, end)), ``corrupt`` (one random bit flipped in a % of the TCU's inputs),
 ``replay`` (a speed frame from ``age`` s ago re-sent every ``every`` s), ``forge_command`` (a
 TCC_COMMAND from a foreign node with a wrong CRC), ``flood_zero`` (ID 0x000, 8 bytes, every 0.3 ms),
-``flood_random`` (random IDs outside the DBC with random data, every 0.5 ms), ``error_frames``.
-Not modelled here: delay/jitter and reordering (lockstep delivers each tick's frames in one batch),
-stale values with valid counters, reluctor tooth faults, bus-off -- see the README's fault table.
+``flood_random`` (random IDs outside the DBC with random data, every 0.5 ms), ``error_frames`` (error
+frames, optionally of the CAN_ERR_BUSOFF class), ``delay`` (speed frames late by ``ms`` + jitter, hence
+reordered), ``stale`` (speed values frozen behind a valid counter and CRC), ``dropout`` (a speed signal
+reads 0 in valid frames), ``glitch`` (one frame reads double pump speed every ``every`` s).
+
+Sensor kinds (the reluctor model, see :mod:`plant_emulator.reluctor`; ``sensor`` is ``pump`` or
+``turbine``): ``missing_teeth`` (``teeth``: indices of broken teeth), ``sensor_open`` (no edges: the
+capture unit holds its last period, then reads 0 after its stall timeout), ``tooth_glitch`` (a spurious
+edge every ``every`` s).
 """
 
 from __future__ import annotations
 
+import math
 import random
 from collections import Counter, deque
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
 import can
 
+from plant_emulator.reluctor import ReluctorSensor
 from tcu.codec import Contract
 from tcu.errors import ConfigError
 
@@ -68,6 +77,7 @@ FAULT_SETS: dict[str, FaultSet] = {
     "stale": FaultSet(
         "speed values frozen 6.0-6.5 s behind a valid counter and CRC (not detectable by E2E)",
         ({"kind": "stale", "start": 6.0, "end": 6.5},),
+        failsafe_expected=True,
     ),
     "dropout": FaultSet(
         "turbine speed reads 0 RPM from 6.0 s to 6.5 s (sensor dropout, valid frames)",
@@ -75,8 +85,21 @@ FAULT_SETS: dict[str, FaultSet] = {
         failsafe_expected=True,
     ),
     "glitch": FaultSet(
-        "one pump-speed frame reads double every 0.5 s from 5 s (tooth-count glitch)",
+        "one pump-speed frame reads double every 0.5 s from 5 s (tooth-count glitch, signal level)",
         ({"kind": "glitch", "start": 5.0, "every": 0.5},),
+    ),
+    "missing-teeth": FaultSet(
+        "turbine wheel: teeth 7 and 23 of 40 broken from 5 s (reluctor model)",
+        ({"kind": "missing_teeth", "sensor": "turbine", "teeth": [7, 23], "start": 5.0},),
+    ),
+    "sensor-open": FaultSet(
+        "turbine sensor open circuit 6.0-6.5 s: last period held, then 0 RPM (reluctor model)",
+        ({"kind": "sensor_open", "sensor": "turbine", "start": 6.0, "end": 6.5},),
+        failsafe_expected=True,
+    ),
+    "tooth-glitch": FaultSet(
+        "crank wheel: a spurious edge every 0.25 s from 5 s (interference, reluctor model)",
+        ({"kind": "tooth_glitch", "sensor": "pump", "every": 0.25, "start": 5.0},),
     ),
     "bus-off": FaultSet(
         "bus-off indications (error frames with the CAN_ERR_BUSOFF class) every 5 ms, 6.0-6.2 s",
@@ -91,7 +114,10 @@ FAULT_SETS: dict[str, FaultSet] = {
 }
 
 
-KINDS = frozenset(
+SENSOR_KINDS = frozenset({"missing_teeth", "sensor_open", "tooth_glitch"})
+"""Faults injected inside the plant's reluctor sensors (:class:`SensorFaults`)."""
+
+FRAME_KINDS = frozenset(
     {
         "drop",
         "sensor_stop",
@@ -107,6 +133,88 @@ KINDS = frozenset(
         "glitch",
     }
 )
+"""Faults injected into the emulator's frames (:class:`Injector`)."""
+
+SPEED_FRAME_REMOVERS = frozenset({"drop", "sensor_stop", "delay"})
+"""Frame kinds that withhold speed frames, which clock a lockstep TCU in another process."""
+
+
+def split_specs(specs: Iterable[dict[str, Any]]) -> tuple[tuple[dict[str, Any], ...], tuple[dict[str, Any], ...]]:
+    """``(sensor_specs, frame_specs)``; an unknown kind or a non-numeric time is a ConfigError."""
+    sensor, frame = [], []
+    for s in specs:
+        kind = s.get("kind") if isinstance(s, dict) else None
+        if kind in SENSOR_KINDS:
+            sensor.append(s)
+        elif kind in FRAME_KINDS:
+            frame.append(s)
+        else:
+            raise ConfigError(f"unknown fault kind {kind!r}; kinds: {', '.join(sorted(FRAME_KINDS | SENSOR_KINDS))}")
+        for key in ("start", "end", "every", "pct", "age", "ms", "jitter_ms"):
+            v = s.get(key)
+            if v is not None and not (isinstance(v, (int, float)) and math.isfinite(v)):
+                raise ConfigError(f"fault {kind}: {key!r} must be a finite number, got {v!r}")
+    return tuple(sensor), tuple(frame)
+
+
+class SensorFaults:
+    """Sensor fault specs applied to the plant's reluctor sensors at each tick (pure; no clock)."""
+
+    def __init__(self, specs: Iterable[dict[str, Any]], sensors: dict[str, ReluctorSensor]) -> None:
+        self.injected: Counter[str] = Counter()
+        self._faults = []
+        for s in specs:
+            name = s.get("sensor", "turbine")
+            if name not in sensors:
+                raise ConfigError(f"fault {s['kind']}: sensor must be one of {sorted(sensors)}, got {name!r}")
+            sensor = sensors[name]
+            teeth = s.get("teeth", [0])
+            if s["kind"] == "missing_teeth" and not (
+                isinstance(teeth, list) and teeth and all(isinstance(k, int) and not isinstance(k, bool) for k in teeth)
+            ):
+                raise ConfigError(
+                    f"fault missing_teeth: 'teeth' must be a non-empty list of tooth indices, got {teeth!r}"
+                )
+            every = float(s.get("every", 0.5))
+            if s["kind"] == "tooth_glitch" and not every > 0:
+                raise ConfigError(f"fault tooth_glitch: 'every' must be > 0 s, got {every}")
+            missing = frozenset(teeth) if s["kind"] == "missing_teeth" else frozenset()
+            sensor.set_faults(missing)  # validates the indices now, not mid-run
+            sensor.set_faults()
+            self._faults.append(
+                (s["kind"], sensor, float(s.get("start", 0.0)), float(s.get("end", math.inf)), missing, every)
+            )
+        self._sensors = list(sensors.values())
+        self._next: dict[int, float] = {}
+        self._counts = {id(x): (x.edges_suppressed, x.edges_added) for x in self._sensors}
+
+    def apply(self, now: float) -> None:
+        """Set the faults active at ``now`` (s); count the edges the last step suppressed or added."""
+        if not self._faults:
+            return
+        for sensor in self._sensors:
+            sup, add = self._counts[id(sensor)]
+            if sensor.edges_suppressed > sup:
+                kind = "sensor_open" if sensor.open_circuit else "missing_teeth"
+                self.injected[kind] += sensor.edges_suppressed - sup
+            if sensor.edges_added > add:
+                self.injected["tooth_glitch"] += sensor.edges_added - add
+        active: dict[int, tuple[set[int], bool]] = {id(x): (set(), False) for x in self._sensors}
+        for i, (kind, sensor, start, end, missing, every) in enumerate(self._faults):
+            if not start <= now < end:
+                continue
+            teeth, is_open = active[id(sensor)]
+            if kind == "missing_teeth":
+                teeth |= missing
+            elif kind == "sensor_open":
+                active[id(sensor)] = (teeth, True)
+            elif now >= self._next.get(i, start):
+                self._next[i] = now + every
+                sensor.add_spurious_edge()
+        for sensor in self._sensors:
+            teeth, is_open = active[id(sensor)]
+            sensor.set_faults(frozenset(teeth), is_open)
+            self._counts[id(sensor)] = (sensor.edges_suppressed, sensor.edges_added)
 
 
 @dataclass
@@ -127,7 +235,6 @@ class Injector:
         self._next: dict[int, float] = {}
         self._flood_acc: dict[int, float] = {}
         self._done: set[int] = set()
-        self.sensor_stop_at: float | None = None
         self._held: list[tuple[float, int, can.Message]] = []
         self._frozen: dict[str, float] | None = None
         from tcu.codec import Transmitter
@@ -135,10 +242,8 @@ class Injector:
         self._speed_tx = Transmitter(self.contract, ["SPEED_SENSORS"])
         self._speed_msg = self.contract.spec("SPEED_SENSORS").message
         for s in self.specs:
-            if s.get("kind") not in KINDS:
-                raise ConfigError(f"unknown fault kind {s.get('kind')!r}")
-            if s["kind"] == "sensor_stop":
-                self.sensor_stop_at = float(s.get("start", 0.0))
+            if s.get("kind") not in FRAME_KINDS:
+                raise ConfigError(f"unknown frame fault kind {s.get('kind')!r}")
 
     @staticmethod
     def _active(s: dict[str, Any], now: float) -> bool:
@@ -272,15 +377,11 @@ class Injector:
         self._speed_tx._counters["SPEED_SENSORS"] = (counter - 1) % 15  # keep the sender's sequence
         return self._speed_tx.frame("SPEED_SENSORS", values, m.timestamp)
 
-    def tcu(self, frames: list[can.Message], now: float) -> list[can.Message]:
-        return frames
 
-
-def fault_hooks(name: str, seed: int, contract: Contract) -> tuple[Injector, FaultSet]:
+def fault_set(name: str) -> FaultSet:
     if name not in FAULT_SETS:
         raise ConfigError(f"unknown fault set {name!r}; `tcc-study faults --list` shows them")
-    fs = FAULT_SETS[name]
-    return Injector(contract, fs.specs, seed), fs
+    return FAULT_SETS[name]
 
 
 ADDITIVE_KINDS = frozenset({"replay", "forge_command", "flood_zero", "flood_random"})
