@@ -51,7 +51,7 @@ class Recorder:
         self._latest["enabled"] = 0.0
         ids = self.contract.by_name
         self._ids = {name: spec.frame_id for name, spec in ids.items()}
-        self._decoders = {spec.frame_id: spec.message for spec in ids.values()}
+        self._decoders = {spec.frame_id: spec for spec in ids.values()}
         self._truth_id = self._ids.get("PLANT_TRUTH_SPEEDS")
         self._sensor_id = self._ids.get("SPEED_SENSORS")
         self._map = {
@@ -93,7 +93,7 @@ class Recorder:
         if mapping is None:
             return False
         try:
-            values = self._decoders[fid].decode(bytes(msg.data), decode_choices=False)
+            values = self._decoders[fid].decode(msg.data)
         except Exception:
             return False
         latest = self._latest

@@ -73,6 +73,65 @@ class Classification(enum.IntEnum):
         return self not in (Classification.OK, Classification.OK_SOME_LOST, Classification.NOT_SUBSCRIBED)
 
 
+class FramePayload(bytearray):
+    """A frame's data bytes.  python-can's virtual bus deep-copies every frame once per receiver, and
+    ``copy.deepcopy`` of a plain bytearray goes through ``__reduce_ex__`` -- the largest single cost of a
+    lockstep run in the profile; this one copies itself directly.  Otherwise a plain bytearray."""
+
+    __slots__ = ()
+
+    def __deepcopy__(self, memo: dict[int, Any]) -> FramePayload:
+        return FramePayload(self)
+
+
+class PackedLayout:
+    """A message's signals packed into one Python int: what cantools does through bitstruct, without its
+    per-call dictionaries and format objects (encode 1.8x, decode 1.7x faster on an 8-byte frame,
+    measured by ``tools/bench.py``).  Scaling is cantools' own conversion object per signal, so values and rounding
+    are identical (``tests/test_codec.py`` compares both on random payloads); only the bit packing is
+    here.  Built for messages whose signals are all little-endian (Intel) integers and not multiplexed;
+    :meth:`of` returns None for any other message, which then goes through cantools."""
+
+    __slots__ = ("fields", "length")
+
+    def __init__(self, fields: tuple[tuple[str, int, int, int, Any], ...], length: int) -> None:
+        self.fields = fields  # (name, start bit, mask, sign bit or 0, cantools conversion)
+        self.length = length
+
+    @classmethod
+    def of(cls, message: Any) -> PackedLayout | None:
+        if message.is_multiplexed():
+            return None
+        fields = []
+        for sig in message.signals:
+            if sig.byte_order != "little_endian" or sig.conversion.is_float:
+                return None
+            sign = 1 << (sig.length - 1) if sig.is_signed else 0
+            fields.append((sig.name, sig.start, (1 << sig.length) - 1, sign, sig.conversion))
+        return cls(tuple(fields), message.length)
+
+    def encode(self, values: dict[str, float]) -> bytes:
+        """Physical values -> payload; ValueError when a raw value does not fit its bits (as cantools)."""
+        word = 0
+        for name, start, mask, sign, conv in self.fields:
+            raw = conv.numeric_scaled_to_raw(values[name])
+            if not (-sign <= raw <= (mask >> 1 if sign else mask)):
+                raise ValueError(f"signal {name}: raw value {raw} does not fit")
+            word |= (raw & mask) << start
+        return word.to_bytes(self.length, "little")
+
+    def decode(self, data: bytes | bytearray) -> dict[str, float]:
+        """Payload (exactly ``length`` bytes) -> physical values, choices not decoded."""
+        word = int.from_bytes(data, "little")
+        out = {}
+        for name, start, mask, sign, conv in self.fields:
+            raw = (word >> start) & mask
+            if raw & sign:
+                raw -= mask + 1
+            out[name] = conv.raw_to_scaled(raw, False)
+        return out
+
+
 @dataclass
 class MessageSpec:
     """Everything the codec derived from the DBC for one message."""
@@ -88,6 +147,21 @@ class MessageSpec:
     timeout_cycles: int
     ranges: dict[str, tuple[float, float]]
     start_values: dict[str, float]
+    layout: PackedLayout | None = None
+
+    def encode(self, values: dict[str, float]) -> bytes:
+        """Physical values (every signal given) -> payload; raises on values that do not fit."""
+        if self.layout is not None:
+            return self.layout.encode(values)
+        return bytes(self.message.encode(values, scaling=True, strict=False))
+
+    def decode(self, data: bytes | bytearray) -> dict[str, float]:
+        """Payload of exactly ``length`` bytes -> physical values (choices as numbers); raises if shorter."""
+        if self.layout is not None:
+            if len(data) != self.length:
+                raise ValueError(f"{self.name}: {len(data)} bytes, not {self.length}")
+            return self.layout.decode(data)
+        return dict(self.message.decode(bytes(data), decode_choices=False, scaling=True))
 
     @property
     def e2e(self) -> bool:
@@ -166,6 +240,7 @@ class Contract:
             timeout_cycles=timeout_cycles,
             ranges=ranges,
             start_values=starts,
+            layout=PackedLayout.of(m),
         )
 
     def spec(self, name: str) -> MessageSpec:
@@ -221,7 +296,7 @@ class Transmitter:
             data[spec.counter_signal] = counter  # type: ignore[index]
             data[spec.crc_signal] = 0  # type: ignore[index]
         try:
-            raw = bytearray(spec.message.encode(data, scaling=True, strict=False))
+            raw = bytearray(spec.encode(data))
         except Exception:
             self.encode_errors += 1
             raw = bytearray(spec.length)
@@ -233,7 +308,7 @@ class Transmitter:
         spec = self.specs[name]
         return can.Message(
             arbitration_id=spec.frame_id,
-            data=self.payload(name, values),
+            data=FramePayload(self.payload(name, values)),
             is_extended_id=False,
             timestamp=timestamp,
             dlc=spec.length,
@@ -338,7 +413,7 @@ class Receiver:
         if spec.data_id is not None and not p01.e2e_p01_check(bytearray(data), spec.data_id):
             return self._bad(st, Classification.WRONG_CRC)
         try:
-            values = spec.message.decode(bytes(data), decode_choices=False, scaling=True)
+            values = spec.decode(data)
         except Exception:
             return self._bad(st, Classification.WRONG_LENGTH)
         for sig, (lo, hi) in spec.ranges.items():

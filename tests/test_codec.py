@@ -4,6 +4,7 @@ import subprocess
 import sys
 
 import can
+import cantools
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -213,3 +214,44 @@ def test_cantools_reads_our_candump_log_and_dumps_the_dbc(contract, tmp_path):
     for spec in contract.by_id.values():
         assert spec.name in dump
     assert dump.count("Cycle time:") == len(contract.by_id)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.data())
+def test_packed_layout_encodes_and_decodes_exactly_as_cantools(contract, data):
+    """The int-packing codec against cantools itself: the same payload for the same values (within the
+    DBC ranges), the same values for any payload."""
+    spec = data.draw(st.sampled_from(sorted(contract.by_name.values(), key=lambda s: s.name)))
+    assert spec.layout is not None  # every message of our DBC is Intel integers
+    values = {}
+    for sig in spec.message.signals:
+        lo, hi = spec.ranges[sig.name]
+        raw = data.draw(st.integers(round((lo - sig.offset) / sig.scale), round((hi - sig.offset) / sig.scale)))
+        values[sig.name] = data.draw(
+            st.sampled_from([raw * sig.scale + sig.offset, raw * sig.scale + sig.offset + 0.37 * sig.scale])
+        )
+    values = {k: min(max(v, spec.ranges[k][0]), spec.ranges[k][1]) for k, v in values.items()}
+    assert spec.layout.encode(values) == bytes(spec.message.encode(values, scaling=True, strict=False))
+    payload = data.draw(st.binary(min_size=spec.length, max_size=spec.length))
+    ours = spec.layout.decode(payload)
+    theirs = spec.message.decode(payload, decode_choices=False, scaling=True)
+    assert ours == theirs and all(type(ours[k]) is type(theirs[k]) for k in ours)
+
+
+def test_packed_layout_refuses_what_it_cannot_represent(tmp_path):
+    from tcu.codec import PackedLayout
+
+    big_endian = cantools.database.can.Message(
+        frame_id=1,
+        name="M",
+        length=2,
+        signals=[cantools.database.can.Signal("S", start=7, length=16, byte_order="big_endian")],
+    )
+    assert PackedLayout.of(big_endian) is None
+    intel = cantools.database.can.Message(
+        frame_id=2, name="N", length=1, signals=[cantools.database.can.Signal("S", start=0, length=4, is_signed=True)]
+    )
+    layout = PackedLayout.of(intel)
+    assert layout is not None and layout.decode(b"\x0f") == {"S": -1}
+    with pytest.raises(ValueError, match="does not fit"):
+        layout.encode({"S": 8})

@@ -44,6 +44,7 @@ def bench_controllers(steps: int) -> dict[str, dict[str, float]]:
 
 
 def bench_codec(n: int) -> dict[str, dict[str, float]]:
+    """Frame encode and receive through the codec, and the bare signal packing against cantools'."""
     from tcu.codec import Contract, Receiver, Transmitter
 
     c = Contract()
@@ -58,7 +59,30 @@ def bench_codec(n: int) -> dict[str, dict[str, float]]:
         t2 = time.perf_counter_ns()
         enc.append(t1 - t0)
         dec.append(t2 - t1)
-    return {"encode_with_e2e": percentiles(enc), "receive_classify_decode": percentiles(dec)}
+    out = {"encode_with_e2e": percentiles(enc), "receive_classify_decode": percentiles(dec)}
+    # the 8-byte truth frame, four signals: PackedLayout vs cantools on the same values and payload
+    spec = c.spec("PLANT_TRUTH_SPEEDS")
+    assert spec.layout is not None
+    values = {s.name: spec.start_values[s.name] for s in spec.message.signals}
+    values.update(TruthPumpSpeed=1500.25, TruthTurbineSpeed=1450.5)
+    payload = spec.layout.encode(values)
+    timings: dict[str, list[int]] = {
+        k: [] for k in ("packed_encode", "cantools_encode", "packed_decode", "cantools_decode")
+    }
+    for _ in range(n):
+        t0 = time.perf_counter_ns()
+        spec.layout.encode(values)
+        t1 = time.perf_counter_ns()
+        spec.message.encode(values, scaling=True, strict=False)
+        t2 = time.perf_counter_ns()
+        spec.layout.decode(payload)
+        t3 = time.perf_counter_ns()
+        spec.message.decode(payload, decode_choices=False, scaling=True)
+        t4 = time.perf_counter_ns()
+        for k, dt in zip(timings, (t1 - t0, t2 - t1, t3 - t2, t4 - t3), strict=True):
+            timings[k].append(dt)
+    out.update({k: percentiles(v) for k, v in timings.items()})
+    return out
 
 
 def bench_lockstep(repeats: int) -> dict[str, float]:
@@ -133,6 +157,10 @@ def main() -> int:
     }
     lock = bench_lockstep(args.repeats)
     result["realtime_factor"] = lock["realtime_factor"]
+    codec = result["codec_us"]
+    result["packed_speedup"] = {
+        op: codec[f"cantools_{op}"]["median"] / codec[f"packed_{op}"]["median"] for op in ("encode", "decode")
+    }
     result["lockstep"] = lock
     result["python"] = sys.version.split()[0]
     if args.trace_frames:
@@ -143,8 +171,12 @@ def main() -> int:
         print("controller step (physical form), us:")
         for k, v in result["step_us"].items():
             print(f"  {k:<6} median {v['median']:6.1f}   p99 {v['p99']:6.1f}")
-        for k, v in result["codec_us"].items():
+        codec = result["codec_us"]
+        for k, v in codec.items():
             print(f"  {k:<24} median {v['median']:6.1f}   p99 {v['p99']:6.1f}")
+        for op in ("encode", "decode"):
+            ratio = codec[f"cantools_{op}"]["median"] / codec[f"packed_{op}"]["median"]
+            print(f"  PackedLayout {op} is {ratio:.1f}x faster than cantools (medians, this run)")
         print(
             f"thesis scenario, I-DOBC, lockstep on the virtual bus: realtime factor {lock['realtime_factor']:.1f} "
             f"(median of {lock['runs']}), TCU tick median {lock['tcu_tick_us_median']:.1f} us"
