@@ -133,9 +133,10 @@ class Plant:
         self.pump_sensor = ReluctorSensor(config.pump_sensor, config.seed * 2 + 1)
         self.turbine_sensor = ReluctorSensor(config.turbine_sensor, config.seed * 2 + 2)
         nominal_lin = physical_form(nominal or m)
-        self._nom_A = nominal_lin.A
-        self._nom_e = nominal_lin.e
         self._nom_k = 1.0 / nominal_lin.inertias[0] + 1.0 / nominal_lin.inertias[1]
+        A, e = nominal_lin.A, nominal_lin.e
+        # the slip row of the nominal (2.27): d(w_p - w_t)/dt = sum_j (A0j - A1j) x_j + e0 - e1 - k T_c
+        self._nom_slip_row = (*(float(A[0, j] - A[1, j]) for j in range(3)), float(e[0] - e[1]))
         wp0 = rpm_to_rad_s(config.initial_pump_rpm)
         wt0 = rpm_to_rad_s(config.initial_pump_rpm - config.initial_slip_rpm)
         self._op = steady_point(m.converter, wp0, wt0)
@@ -214,7 +215,7 @@ class Plant:
         ) -> tuple[float, float, float, float, float, float]:
             wp, wt, ws, q, phi, wv = x
             shaft = k_s * phi + c_s * (wt - wv)
-            dwp, dwt, dws, dq = deriv((wp, wt, ws, q), t_engine + t_dp, shaft, pressure, t_ds)
+            dwp, dwt, dws, dq = deriv((wp, wt, ws, q), t_engine + t_dp, shaft, pressure, t_ds, False)
             dwv = (shaft - road(wv, grade) - t_dt) * inv_jv
             return (dwp, dwt, dws, dq, wt - wv, dwv)
 
@@ -285,7 +286,9 @@ class Plant:
             raise PlantDivergedError(f"the plant model diverged at t = {self.time:.3f} s (state {x})")
         st.omega_p, st.omega_t, st.omega_s, st.q, self.twist, self.omega_v = x
         self._shaft_torque = k_s * self.twist + c_s * (st.omega_t - self.omega_v)
-        tc.derivatives((st.omega_p, st.omega_t, st.omega_s, st.q), t_engine + t_dp, self._shaft_torque, pressure, t_ds)
+        dx = tc.derivatives(
+            (st.omega_p, st.omega_t, st.omega_s, st.q), t_engine + t_dp, self._shaft_torque, pressure, t_ds
+        )
         out = tc.last
         tr = self.truth
         tr.time = self.time
@@ -295,22 +298,15 @@ class Plant:
         tr.engine_torque = t_engine
         tr.engine_mean_torque = mean
         tr.stator_held = out.stator_held
-        tr.slip_disturbance = self._slip_disturbance(t_engine, d, pressure)
+        tr.slip_disturbance = self._slip_disturbance(dx, out.clutch_torque)
         tr.measured_pump = self.pump_sensor.sample(self.time)
         tr.measured_turbine = self.turbine_sensor.sample(self.time)
         return tr
 
-    def _slip_disturbance(self, t_engine: float, d: list[float], pressure: float) -> float:
-        """True slip acceleration minus the nominal linear prediction, as clutch-torque equivalent (N·m)."""
+    def _slip_disturbance(self, dx: tuple[float, float, float, float], clutch_torque: float) -> float:
+        """True slip acceleration (``dx``, the derivatives at the step's end state) minus the nominal linear
+        prediction, as clutch-torque equivalent (N·m)."""
         st = self.state
-        x = (st.omega_p, st.omega_t, st.omega_s, st.q)
-        c = self.config.model.converter
-        dx = self.converter.derivatives(
-            x, t_engine + self.j_pump * d[0], self._shaft_torque, pressure, t_stator=c.i_stator * d[2]
-        )
-        slip_acc = dx[0] - dx[1]
-        A, e = self._nom_A, self._nom_e
-        xs = (st.omega_p, st.omega_t, st.omega_s)
-        nominal = sum((A[0, j] - A[1, j]) * xs[j] for j in range(3)) + e[0] - e[1]
-        nominal -= self._nom_k * self.converter.last.clutch_torque
-        return (slip_acc - nominal) / self._nom_k
+        c0, c1, c2, e01 = self._nom_slip_row
+        nominal = c0 * st.omega_p + c1 * st.omega_t + c2 * st.omega_s + e01 - self._nom_k * clutch_torque
+        return (dx[0] - dx[1] - nominal) / self._nom_k

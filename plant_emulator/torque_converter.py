@@ -129,9 +129,12 @@ class TorqueConverter:
         t_load: float,
         pressure: float,
         t_stator: float = 0.0,
+        keep: bool = True,
     ) -> tuple[float, float, float, float]:
         """``(w_p', w_t', w_s', Q')`` for pump-shaft torque ``t_engine``, turbine load ``t_load`` and an
-        external stator torque ``t_stator`` (N·m; used only to inject the thesis disturbance)."""
+        external stator torque ``t_stator`` (N·m; used only to inject the thesis disturbance).  With
+        ``keep`` the torques of this evaluation are kept in :attr:`last` (the integrator's inner stages
+        skip that: it is a third of the call's cost)."""
         wp, wt, ws, q = x
         tau_p, tau_t, tau_s, f_q = self.fluid_torques(wp, wt, ws, q)
         tau_s += t_stator
@@ -145,14 +148,16 @@ class TorqueConverter:
             dq = m[2][0] * fp + m[2][1] * ft + m[2][2] * f_q
             reaction = self._rho_s_stator * dq - tau_s
             if reaction >= 0.0:
-                self.last = ConverterOutputs(tau_p, tau_t, tau_s, reaction, t_c, 0.0, True)
+                if keep:
+                    self.last = ConverterOutputs(tau_p, tau_t, tau_s, reaction, t_c, 0.0, True)
                 return dwp, dwt, 0.0, dq
         m4 = self._inv_free
         dwp = m4[0][0] * fp + m4[0][1] * ft + m4[0][2] * tau_s + m4[0][3] * f_q
         dwt = m4[1][0] * fp + m4[1][1] * ft + m4[1][2] * tau_s + m4[1][3] * f_q
         dws = m4[2][0] * fp + m4[2][1] * ft + m4[2][2] * tau_s + m4[2][3] * f_q
         dq = m4[3][0] * fp + m4[3][1] * ft + m4[3][2] * tau_s + m4[3][3] * f_q
-        self.last = ConverterOutputs(tau_p, tau_t, tau_s, 0.0, t_c, 0.0, False)
+        if keep:
+            self.last = ConverterOutputs(tau_p, tau_t, tau_s, 0.0, t_c, 0.0, False)
         return dwp, dwt, dws, dq
 
     def substeps(self, pressure: float, dt: float) -> int:

@@ -25,28 +25,34 @@ class FluidModel:
         self._tan = (math.tan(tc.a_pump), math.tan(tc.a_turbine), math.tan(tc.a_stator))
         self._tan_in = (math.tan(tc.b_pump), math.tan(tc.b_turbine), math.tan(tc.b_stator))
         self._sec2_sum = sum(1.0 / math.cos(a) ** 2 for a in (tc.a_pump, tc.a_turbine, tc.a_stator))
+        rp, rt, rs = tc.r_pump, tc.r_turbine, tc.r_stator
+        tp, tt, ts = self._tan
+        bp, bt, bs = self._tan_in
+        # the model is evaluated six times per simulated millisecond: its constant products once, here
+        self._k = (
+            tc.rho, 1.0 / tc.flow_area, rp * rp, rt * rt, rs * rs, rp * tp, rt * tt, rs * ts,
+            ts - bp, tp - bt, tt - bs, 0.5 * tc.rho * tc.c_shock, 0.5 * tc.rho * tc.c_friction * self._sec2_sum,
+            rp, rt, rs,
+        )  # fmt: skip
 
     def fluid_torques(self, wp: float, wt: float, ws: float, q: float) -> tuple[float, float, float, float]:
         """Fluid torques on pump, turbine, stator (N·m) and the flow equation's right side (Pa)."""
-        tc = self.tc
-        rho = tc.rho
-        rp, rt, rs = tc.r_pump, tc.r_turbine, tc.r_stator
-        tp, tt, ts = self._tan
-        v = q / tc.flow_area
-        mp = wp * rp * rp + rp * v * tp  # angular momentum per unit mass leaving each element
-        mt = wt * rt * rt + rt * v * tt
-        ms = ws * rs * rs + rs * v * ts
-        tau_p = -rho * q * (mp - ms)
-        tau_t = -rho * q * (mt - mp)
-        tau_s = -rho * q * (ms - mt)
-        bp, bt, bs = self._tan_in
-        vp = rs * (ws - wp) + v * (ts - bp)
-        vt = rp * (wp - wt) + v * (tp - bt)
-        vs = rt * (wt - ws) + v * (tt - bs)
-        p_loss = 0.5 * rho * (tc.c_shock * (vp * vp + vt * vt + vs * vs) + tc.c_friction * v * v * self._sec2_sum)
+        rho, inv_area, rp2, rt2, rs2, rtp, rtt, rts, dp, dt_, ds, k_shock, k_fric, rp, rt, rs = self._k
+        v = q * inv_area
+        mp = wp * rp2 + v * rtp  # angular momentum per unit mass leaving each element
+        mt = wt * rt2 + v * rtt
+        ms = ws * rs2 + v * rts
+        rq = rho * q
+        tau_p = -rq * (mp - ms)
+        tau_t = -rq * (mt - mp)
+        tau_s = -rq * (ms - mt)
+        vp = rs * (ws - wp) + v * dp
+        vt = rp * (wp - wt) + v * dt_
+        vs = rt * (wt - ws) + v * ds
+        p_loss = k_shock * (vp * vp + vt * vt + vs * vs) + k_fric * v * v
         f_q = (
-            rho * (rp * rp * (wp * wp - wt * wp) + rt * rt * (wt * wt - ws * wt) + rs * rs * (ws * ws - wp * ws))
-            + rho * v * (wp * (rp * tp - rs * ts) + wt * (rt * tt - rp * tp) + ws * (rs * ts - rt * tt))
+            rho * (rp2 * (wp * wp - wt * wp) + rt2 * (wt * wt - ws * wt) + rs2 * (ws * ws - wp * ws))
+            + rho * v * (wp * (rtp - rts) + wt * (rtt - rtp) + ws * (rts - rtt))
             - p_loss
         )
         return tau_p, tau_t, tau_s, f_q
