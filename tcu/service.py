@@ -207,15 +207,19 @@ class TcuCore:
         self.counters.overruns += missed
 
     # -- helpers ---------------------------------------------------------------------------------------
-    def _is_stale(self, raw: tuple[float, float], now: float) -> bool:
+    def _is_stale(self, pump: float, turbine: float, now: float) -> bool:
         """Whether a speed value (RPM, as sent) has not changed for ``stale_after`` while turning."""
         cfg = self.config
-        changed = tuple(
-            now if r != last else t for r, last, t in zip(raw, self._raw_speeds, self._changed_at, strict=True)
-        )
-        self._raw_speeds, self._changed_at = raw, (changed[0], changed[1])
-        return any(
-            r > cfg.stale_min_rpm and now - t >= cfg.stale_after - 1e-9 for r, t in zip(raw, changed, strict=True)
+        last_p, last_t = self._raw_speeds
+        since_p, since_t = self._changed_at
+        if pump != last_p:
+            since_p = now
+        if turbine != last_t:
+            since_t = now
+        self._raw_speeds, self._changed_at = (pump, turbine), (since_p, since_t)
+        limit = cfg.stale_after - 1e-9
+        return (pump > cfg.stale_min_rpm and now - since_p >= limit) or (
+            turbine > cfg.stale_min_rpm and now - since_t >= limit
         )
 
     def _read_speeds(self, dt: float, now: float) -> bool:
@@ -236,7 +240,7 @@ class TcuCore:
         dropout = cfg.dropout_rpm * RAD_S_PER_RPM
         if (wp <= 0.0 and wt > dropout) or (wt <= 0.0 and wp > dropout):
             ok = False
-        if self._is_stale((v["PumpSpeed"], v["TurbineSpeed"]), now):
+        if self._is_stale(v["PumpSpeed"], v["TurbineSpeed"], now):
             ok = False
             self.counters.stale_samples += 1
         if self._last_speeds is not None and dt > 0:
