@@ -11,7 +11,8 @@ TCC_COMMAND from a foreign node with a wrong CRC), ``flood_zero`` (ID 0x000, 8 b
 ``flood_random`` (random IDs outside the DBC with random data, every 0.5 ms), ``error_frames`` (error
 frames, optionally of the CAN_ERR_BUSOFF class), ``delay`` (speed frames late by ``ms`` + jitter, hence
 reordered), ``stale`` (speed values frozen behind a valid counter and CRC), ``dropout`` (a speed signal
-reads 0 in valid frames), ``glitch`` (one frame reads double pump speed every ``every`` s).
+reads 0 in valid frames), ``glitch`` (one frame reads double pump speed every ``every`` s),
+``frozen_counter`` (the speed frames' alive counter stops, CRC valid).
 
 Sensor kinds (the reluctor model, see :mod:`plant_emulator.reluctor`; ``sensor`` is ``pump`` or
 ``turbine``): ``missing_teeth`` (``teeth``: indices of broken teeth), ``sensor_open`` (no edges: the
@@ -79,6 +80,11 @@ FAULT_SETS: dict[str, FaultSet] = {
         ({"kind": "stale", "start": 6.0, "end": 6.5},),
         failsafe_expected=True,
     ),
+    "frozen-counter": FaultSet(
+        "the speed frames' alive counter stops 6.0-6.5 s (values and CRC valid): no new data",
+        ({"kind": "frozen_counter", "start": 6.0, "end": 6.5},),
+        failsafe_expected=True,
+    ),
     "dropout": FaultSet(
         "turbine speed reads 0 RPM from 6.0 s to 6.5 s (sensor dropout, valid frames)",
         ({"kind": "dropout", "start": 6.0, "end": 6.5},),
@@ -131,6 +137,7 @@ FRAME_KINDS = frozenset(
         "stale",
         "dropout",
         "glitch",
+        "frozen_counter",
     }
 )
 """Faults injected into the emulator's frames (:class:`Injector`)."""
@@ -237,6 +244,7 @@ class Injector:
         self._done: set[int] = set()
         self._held: list[tuple[float, int, can.Message]] = []
         self._frozen: dict[str, float] | None = None
+        self._frozen_counter: int | None = None
         from tcu.codec import Transmitter
 
         self._speed_tx = Transmitter(self.contract, ["SPEED_SENSORS"])
@@ -286,7 +294,7 @@ class Injector:
                 due = sorted((x for x in self._held if x[0] <= now + 1e-9), key=lambda x: x[0])
                 self._held = [x for x in self._held if x[0] > now + 1e-9]
                 frames = keep + [m for _t, _n, m in due]
-            elif kind in ("stale", "dropout", "glitch"):
+            elif kind in ("stale", "dropout", "glitch", "frozen_counter"):
                 frames = [self._rewrite(kind, s, i, m, now) if m.arbitration_id == self.speed_id else m for m in frames]
             elif kind == "sensor_stop":
                 n = len(frames)
@@ -359,9 +367,13 @@ class Injector:
         return out + frames
 
     def _rewrite(self, kind: str, s: dict[str, Any], i: int, m: can.Message, now: float) -> can.Message:
-        """Re-encode a speed frame with a valid counter and CRC but wrong content."""
+        """Re-encode a speed frame with a valid CRC but wrong content (or, ``frozen_counter``, a counter
+        that stopped at its value when the fault began)."""
         values = self._speed_msg.decode(bytes(m.data), decode_choices=False)
-        if kind == "stale":
+        counter = int(values["SPD_Counter"])
+        if kind == "frozen_counter":
+            counter = self._frozen_counter = counter if self._frozen_counter is None else self._frozen_counter
+        elif kind == "stale":
             if self._frozen is None:
                 self._frozen = {"PumpSpeed": values["PumpSpeed"], "TurbineSpeed": values["TurbineSpeed"]}
             values.update(self._frozen)
@@ -373,8 +385,7 @@ class Injector:
             self._next[i] = now + float(s.get("every", 0.5))
             values["PumpSpeed"] = min(values["PumpSpeed"] * 2.0, 8000.0)
         self.injected[kind] += 1
-        counter = int(values["SPD_Counter"])
-        self._speed_tx._counters["SPEED_SENSORS"] = (counter - 1) % 15  # keep the sender's sequence
+        self._speed_tx._counters["SPEED_SENSORS"] = (counter - 1) % 15  # the sender's sequence (or frozen)
         return self._speed_tx.frame("SPEED_SENSORS", values, m.timestamp)
 
 

@@ -96,6 +96,17 @@ def test_stale_values_behind_a_valid_counter_drive_the_safe_state():
     assert m["failsafe_reaction_ms"] <= 80.0 and m["lockup_events"] == 0
 
 
+def test_a_frozen_alive_counter_is_no_new_data():
+    """Pass: the speed frames' counter stops (CRC valid): every repeat is rejected as REPEATED, the data
+    turns invalid and the TCU reaches zero pressure within 80 ms; the one frame after the fault, whose
+    counter jumps, is WRONG_SEQUENCE and the sequence resynchronises."""
+    m = run("frozen-counter", level=10.0).metrics
+    print(f"frozen-counter: failsafe_reaction_ms = {m['failsafe_reaction_ms']:.0f}, {m['rejected_frames']}")
+    assert m["rejected_frames"]["REPEATED"] == m["injected_faults"]["frozen_counter"] - 1
+    assert m["rejected_frames"].get("WRONG_SEQUENCE", 0) <= 1
+    assert m["failsafe_entries"] == 1 and m["failsafe_reaction_ms"] <= 80.0 and m["lockup_events"] == 0
+
+
 def test_missing_teeth_in_the_reluctor_are_held_without_failsafe():
     """Pass: two broken teeth on the turbine wheel (the plant's reluctor model, not the frames): every
     revolution's low readings are rejected as implausible steps and counted; no fail-safe, no lock-up,
