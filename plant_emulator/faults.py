@@ -12,7 +12,8 @@ TCC_COMMAND from a foreign node with a wrong CRC), ``flood_zero`` (ID 0x000, 8 b
 frames, optionally of the CAN_ERR_BUSOFF class), ``delay`` (speed frames late by ``ms`` + jitter, hence
 reordered), ``stale`` (speed values frozen behind a valid counter and CRC), ``dropout`` (a speed signal
 reads 0 in valid frames), ``glitch`` (one frame reads double pump speed every ``every`` s),
-``frozen_counter`` (the speed frames' alive counter stops, CRC valid).
+``frozen_counter`` (the speed frames' alive counter stops, CRC valid), ``forge_sensor`` (a foreign
+node's SPEED_SENSORS frames with a correct CRC and its own counter).
 
 Sensor kinds (the reluctor model, see :mod:`plant_emulator.reluctor`; ``sensor`` is ``pump`` or
 ``turbine``): ``missing_teeth`` (``teeth``: indices of broken teeth), ``sensor_open`` (no edges: the
@@ -63,6 +64,10 @@ FAULT_SETS: dict[str, FaultSet] = {
     "forge": FaultSet(
         "a foreign node sends TCC_COMMAND (1500 kPa, wrong CRC) every 10 ms from 5 s",
         ({"kind": "forge_command", "start": 5.0, "every": 0.01},),
+    ),
+    "forge-sensor": FaultSet(
+        "a foreign node sends SPEED_SENSORS (3000/500 RPM, correct CRC, its own counter) every 10 ms from 5 s",
+        ({"kind": "forge_sensor", "start": 5.0, "every": 0.01},),
     ),
     "flood-zero": FaultSet(
         "DoS: ID 0x000 every 0.3 ms from 5 s to 7 s", ({"kind": "flood_zero", "start": 5.0, "end": 7.0},)
@@ -138,6 +143,7 @@ FRAME_KINDS = frozenset(
         "dropout",
         "glitch",
         "frozen_counter",
+        "forge_sensor",
     }
 )
 """Faults injected into the emulator's frames (:class:`Injector`)."""
@@ -248,6 +254,8 @@ class Injector:
         from tcu.codec import Transmitter
 
         self._speed_tx = Transmitter(self.contract, ["SPEED_SENSORS"])
+        self._forger = Transmitter(self.contract, ["SPEED_SENSORS"])
+        self._forger._counters["SPEED_SENSORS"] = self.rng.randrange(15)
         self._speed_msg = self.contract.spec("SPEED_SENSORS").message
         for s in self.specs:
             if s.get("kind") not in FRAME_KINDS:
@@ -319,6 +327,17 @@ class Injector:
                         )
                     )
                     self.injected["replay"] += 1
+            elif kind == "forge_sensor" and now >= self._next.get(i, 0.0):
+                # a foreign node with its own alive counter and a correct CRC (E2E is not authentication)
+                # claims a large slip, to make the TCU apply the clutch
+                self._next[i] = now + float(s.get("every", 0.01))
+                values = {
+                    "PumpSpeed": float(s.get("pump_rpm", 3000.0)),
+                    "TurbineSpeed": float(s.get("turbine_rpm", 500.0)),
+                }
+                values.update(PumpSpeedValid=1.0, TurbineSpeedValid=1.0)
+                out.append(self._forger.frame("SPEED_SENSORS", values, now))
+                self.injected["forge_sensor"] += 1
             elif kind == "forge_command" and now >= self._next.get(i, 0.0):
                 self._next[i] = now + float(s.get("every", 0.01))
                 spec = self.contract.spec("TCC_COMMAND")
@@ -395,7 +414,7 @@ def fault_set(name: str) -> FaultSet:
     return FAULT_SETS[name]
 
 
-ADDITIVE_KINDS = frozenset({"replay", "forge_command", "flood_zero", "flood_random"})
+ADDITIVE_KINDS = frozenset({"replay", "forge_command", "forge_sensor", "flood_zero", "flood_random"})
 """What a separate node on a real bus can do: add frames (it cannot drop or alter other nodes' frames)."""
 
 
@@ -416,7 +435,7 @@ def run_injector_node(
     if not kinds <= ADDITIVE_KINDS:
         raise ConfigError(
             f"fault set {name!r} needs to drop or alter other nodes' frames ({', '.join(sorted(kinds))}); "
-            "a separate node can only add frames: replay, forge, flood-zero, flood-random"
+            "a separate node can only add frames: replay, forge, forge-sensor, flood-zero, flood-random"
         )
     inj = Injector(contract, fs.specs, seed)
     t0 = time.monotonic()

@@ -96,6 +96,22 @@ def test_stale_values_behind_a_valid_counter_drive_the_safe_state():
     assert m["failsafe_reaction_ms"] <= 80.0 and m["lockup_events"] == 0
 
 
+def test_forged_sensor_frames_with_a_correct_crc_are_stopped_by_sequence_or_plausibility():
+    """Pass: a foreign node's SPEED_SENSORS frames (correct CRC, its own counter) claiming 2500 RPM of
+    slip: E2E rejects those whose counter does not fit the sequence, the plausibility rules hold the
+    ones that happen to fit (E2E is not authentication); no fail-safe, no lock-up, tracking within
+    0.5 RPM of the fault-free run."""
+    base = run_closed_loop(RunSpec(controller="idobc", level_pct=10.0, seed=0)).metrics
+    m = run("forge-sensor", level=10.0).metrics
+    forged = m["injected_faults"]["forge_sensor"]
+    print(f"forge-sensor: {forged} forged, rejected {m['rejected_frames']}, held {m['implausible_samples']}")
+    assert forged == 500
+    assert m["rejected_frames"].get("WRONG_SEQUENCE", 0) > 0 and m["implausible_samples"] > 0
+    assert sum(m["rejected_frames"].values()) + m["implausible_samples"] >= forged
+    assert m["failsafe_entries"] == 0 and m["lockup_events"] == 0
+    assert m["tracking_rms_rpm"] < base["tracking_rms_rpm"] + 0.5
+
+
 def test_a_frozen_alive_counter_is_no_new_data():
     """Pass: the speed frames' counter stops (CRC valid): every repeat is rejected as REPEATED, the data
     turns invalid and the TCU reaches zero pressure within 80 ms; the one frame after the fault, whose
