@@ -17,8 +17,9 @@ present pressure, and SLIP starts its controller bumplessly from the pressure in
 
 Plausibility rules (documented; constants in :class:`TcuConfig`):
 * turbine faster than pump by more than ``max_reverse_slip_rpm`` (drive: the pump drives the turbine);
-* a speed step larger than ``max_accel`` x dt between two samples (a tooth-count glitch): the sample is
-  replaced by the previous one and counted; ``implausible_after`` in a row latch the fault;
+* a speed step larger than ``max_accel`` x the time since the last accepted sample (at least one tick):
+  a tooth-count glitch or a missing tooth.  The sample is replaced by the previous one and counted;
+  ``implausible_after`` in a row latch the fault;
 * a speed of 0 while the other shaft turns faster than ``dropout_rpm`` (sensor dropout);
 * a speed value unchanged, to the last bit, for ``stale_after`` while above ``stale_min_rpm`` (a value
   frozen behind a valid counter and CRC, which E2E cannot see).  A tone wheel's pitch errors and timer
@@ -168,6 +169,7 @@ class TcuCore:
         self.last_time: float | None = None
         self._healthy_since: float | None = None
         self._last_speeds: tuple[float, float] | None = None
+        self._last_speeds_time = 0.0
         self._implausible_run = 0
         self._raw_speeds: tuple[float, float] = (math.nan, math.nan)
         self._changed_at: tuple[float, float] = (0.0, 0.0)
@@ -222,7 +224,7 @@ class TcuCore:
             turbine > cfg.stale_min_rpm and now - since_t >= limit
         )
 
-    def _read_speeds(self, dt: float, now: float) -> bool:
+    def _read_speeds(self, now: float) -> bool:
         """Update ``omega_p/omega_t`` from a fresh speed frame; return plausibility of the sample."""
         st = self._speed
         if not st.fresh:
@@ -243,20 +245,23 @@ class TcuCore:
         if self._is_stale(v["PumpSpeed"], v["TurbineSpeed"], now):
             ok = False
             self.counters.stale_samples += 1
-        if self._last_speeds is not None and dt > 0:
-            limit = cfg.max_accel * max(dt, cfg.tick)
+        if self._last_speeds is not None:
+            # the step allowed grows with the time since the sample it is compared with: after lost or
+            # late frames the shafts have had that long to accelerate
+            limit = cfg.max_accel * max(now - self._last_speeds_time, cfg.tick)
             lp, lt = self._last_speeds
             if abs(wp - lp) > limit or abs(wt - lt) > limit:
                 ok = False
         if ok:
             self._implausible_run = 0
             self.omega_p, self.omega_t = wp, wt
-            self._last_speeds = (wp, wt)
+            self._last_speeds, self._last_speeds_time = (wp, wt), now
         else:
             self._implausible_run += 1
             self.counters.implausible_samples += 1
             if self._implausible_run >= cfg.implausible_after:
-                self._last_speeds = (wp, wt)  # re-anchor so a genuine level change can recover
+                # re-anchor so a genuine level change can recover
+                self._last_speeds, self._last_speeds_time = (wp, wt), now
         return self._implausible_run < cfg.implausible_after
 
     def _engine_torque(self) -> float:
@@ -319,7 +324,7 @@ class TcuCore:
         self.last_time = now
         self.counters.ticks += 1
         self.rx.update(now)
-        plausible = self._read_speeds(dt, now)
+        plausible = self._read_speeds(now)
         faults = self.faults & Fault.FOREIGN_COMMAND
         if not self._speed.valid:
             faults |= Fault.SENSOR_INVALID

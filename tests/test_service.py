@@ -100,6 +100,26 @@ def test_implausible_speeds_are_held_then_latched(contract):
     assert core.faults & Fault.IMPLAUSIBLE_SENSOR and core.state == TccState.FAIL_SAFE
 
 
+def test_the_speed_step_limit_grows_with_the_time_since_the_last_sample(contract):
+    """A 60 RPM change is implausible 1 ms after the last sample (limit 5000 rad/s^2 x 1 ms = 48 RPM)
+    but plausible 3 ms after it (two frames lost: the most the E2E sequence check lets through)."""
+    for gap_ms, expect_held in ((1, True), (3, False)):
+        core = TcuCore(TcuConfig(controller="pi", always_enabled=True), contract)
+        feeder = Feeder(contract)
+        run(core, feeder, 0.2, pump=1500.0, turbine=1450.0)
+        before = core.counters.implausible_samples
+        for k in range(gap_ms - 1):  # the TCU keeps ticking; only the speed frames are missing
+            now = 0.2 + k * 1e-3
+            for f in feeder.frames(now)[1:]:
+                core.on_frame(f, now)
+            core.tick(now)
+        t = 0.2 + (gap_ms - 1) * 1e-3
+        for f in feeder.frames(t, pump=1560.0, turbine=1450.0, ripple=False):
+            core.on_frame(f, t)
+        core.tick(t)
+        assert (core.counters.implausible_samples > before) == expect_held, gap_ms
+
+
 def test_frozen_speed_values_behind_valid_frames_are_implausible(contract):
     """Pass: valid frames whose speed values stop changing (stale) drive FAIL_SAFE after stale_after
     (50 ms) above stale_min_rpm; a shaft at rest reading a constant 0 is not stale."""
