@@ -33,7 +33,7 @@ from typing import Any
 import can
 
 from plant_emulator.reluctor import ReluctorSensor
-from tcu.codec import Contract
+from tcu.codec import Contract, Transmitter
 from tcu.errors import ConfigError
 
 
@@ -251,8 +251,6 @@ class Injector:
         self._held: list[tuple[float, int, can.Message]] = []
         self._frozen: dict[str, float] | None = None
         self._frozen_counter: int | None = None
-        from tcu.codec import Transmitter
-
         self._speed_tx = Transmitter(self.contract, ["SPEED_SENSORS"])
         self._forger = Transmitter(self.contract, ["SPEED_SENSORS"])
         self._forger._counters["SPEED_SENSORS"] = self.rng.randrange(15)
