@@ -153,7 +153,14 @@ class RealtimeScheduler:
                 break
             if now < due:
                 # wait for frames until the deadline (recv blocks, so no busy loop)
-                msg = self.bus.recv(timeout=due - now)
+                try:
+                    msg = self.bus.recv(timeout=due - now)
+                except (can.CanError, OSError):
+                    # a failing interface is the node's to judge (bus error -> safe state), never a crash;
+                    # wait out the tick instead of retrying at once
+                    self.node.report_bus_error(now)
+                    msg = None
+                    time.sleep(max(0.0, due - now))
                 now = clock() - start
                 drained = msg is None
                 if msg is not None:

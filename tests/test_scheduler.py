@@ -54,6 +54,12 @@ class QueuedBus:
         pass
 
 
+class FailingBus(QueuedBus):
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        self.clock.t += max(timeout or 0.0, 1e-6)
+        raise can.CanOperationError("interface went away")
+
+
 def _run(cost: float, frames: int) -> tuple[SlowNode, RealtimeScheduler]:
     clock = FakeClock()
     node = SlowNode(clock, cost)
@@ -78,3 +84,13 @@ def test_a_fast_node_ticks_every_period_without_misses():
     assert node.received == [1, 2, 3]
     assert sched.stats.missed == 0
     assert len(node.ticks) == 20
+
+
+def test_a_failing_receive_is_reported_and_the_loop_keeps_ticking():
+    clock = FakeClock()
+    node = SlowNode(clock, 0.1e-3)
+    errors = []
+    node.report_bus_error = errors.append  # type: ignore[method-assign]
+    sched = RealtimeScheduler(FailingBus(clock, 0), node, period=1e-3, clock=clock)  # type: ignore[arg-type]
+    sched.run(duration=0.01)
+    assert len(node.ticks) == 10 and len(errors) >= 9
