@@ -4,6 +4,7 @@ import threading
 import time
 
 import can
+import numpy as np
 import pytest
 
 from plant_emulator.scenario import load_scenario
@@ -17,7 +18,8 @@ from tcu.service import TccState, TcuConfig, TcuCore
 @pytest.mark.parametrize("level", [0.0, 10.0])
 @pytest.mark.parametrize("controller", CONTROLLERS)
 def test_thesis_scenario_holds_slip_without_lockup(controller, level):
-    m = run_closed_loop(RunSpec(controller=controller, level_pct=level, seed=1)).metrics
+    res = run_closed_loop(RunSpec(controller=controller, level_pct=level, seed=1))
+    m = res.metrics
     print(
         f"{controller} {level:g} %: rms {m['rms_error_rpm']:.2f} RPM, tracking {m['tracking_rms_rpm']:.2f} RPM, "
         f"min slip {m['min_slip_rpm']:.1f} RPM, isolation {m['isolation_ratio']:.3f}"
@@ -27,6 +29,15 @@ def test_thesis_scenario_holds_slip_without_lockup(controller, level):
     assert m["coupled_time_s"] == 0.0
     assert m["tracking_rms_rpm"] < 6.0
     assert m["failsafe_entries"] == 0 and not m["rejected_frames"]
+    if controller in ("idobc", "ddobc"):
+        # entry into SLIP: predicted hand-over + target ramp (tcu/service.py); before them both DOBCs
+        # went 39-49 RPM below the target in the 0.5 s after entry (measured with both disabled, seed 1)
+        d = res.data
+        entry = int(np.flatnonzero((d["mode"][1:] == 2) & (d["mode"][:-1] == 1))[0]) + 1
+        window = slice(entry, entry + 500)
+        undershoot = float(np.min((d["pump_rpm"] - d["turbine_rpm"] - d["target_rpm"])[window]))
+        print(f"{controller} {level:g} %: {undershoot:.1f} RPM after entry")
+        assert undershoot > -20.0
 
 
 def test_same_seed_gives_a_byte_identical_trace(tmp_path):

@@ -82,6 +82,7 @@ def test_tooth_count_glitches_are_held_and_counted():
 def test_sensor_dropout_to_zero_drives_the_safe_state():
     m = run("dropout", level=10.0).metrics
     assert m["failsafe_entries"] == 1 and m["false_failsafe_events"] == 0
+    assert m["lockup_events"] == 0  # nor on the re-engagement after it
 
 
 def test_stale_values_behind_a_valid_counter_drive_the_safe_state():
