@@ -254,7 +254,7 @@ class Injector:
         self._speed_tx = Transmitter(self.contract, ["SPEED_SENSORS"])
         self._forger = Transmitter(self.contract, ["SPEED_SENSORS"])
         self._forger._counters["SPEED_SENSORS"] = self.rng.randrange(15)
-        self._speed_msg = self.contract.spec("SPEED_SENSORS").message
+        self._speed_spec = self.contract.spec("SPEED_SENSORS")
         for s in self.specs:
             if s.get("kind") not in FRAME_KINDS:
                 raise ConfigError(f"unknown frame fault kind {s.get('kind')!r}")
@@ -339,10 +339,8 @@ class Injector:
             elif kind == "forge_command" and now >= self._next.get(i, 0.0):
                 self._next[i] = now + float(s.get("every", 0.01))
                 spec = self.contract.spec("TCC_COMMAND")
-                raw = bytearray(
-                    spec.message.encode({"CMD_CRC": 0, "CMD_Counter": 3, "TccMode": 3, "ClutchPressureCmd": 1500.0})
-                )
-                out.append(can.Message(arbitration_id=spec.frame_id, data=bytes(raw), is_extended_id=False))
+                raw = spec.encode({"CMD_CRC": 0, "CMD_Counter": 3, "TccMode": 3, "ClutchPressureCmd": 1500.0})
+                out.append(can.Message(arbitration_id=spec.frame_id, data=raw, is_extended_id=False))
                 self.injected["forge_command"] += 1
             elif kind in ("flood_zero", "flood_random"):
                 period = 0.3e-3 if kind == "flood_zero" else 0.5e-3
@@ -386,7 +384,7 @@ class Injector:
     def _rewrite(self, kind: str, s: dict[str, Any], i: int, m: can.Message, now: float) -> can.Message:
         """Re-encode a speed frame with a valid CRC but wrong content (or, ``frozen_counter``, a counter
         that stopped at its value when the fault began)."""
-        values = self._speed_msg.decode(bytes(m.data), decode_choices=False)
+        values = self._speed_spec.decode(m.data)
         counter = int(values["SPD_Counter"])
         if kind == "frozen_counter":
             counter = self._frozen_counter = counter if self._frozen_counter is None else self._frozen_counter

@@ -78,6 +78,13 @@ def send_all(
             listener.on_message_received(msg)
 
 
+def _feed(node: Node, listeners: Iterable[can.Listener], msg: can.Message, now: float) -> None:
+    """One received frame to the node, then to the listeners (logs, recorders)."""
+    node.on_frame(msg, now)
+    for listener in listeners:
+        listener.on_message_received(msg)
+
+
 def deliver(
     bus: can.BusABC,
     node: Node,
@@ -105,9 +112,7 @@ def deliver(
             continue
         if timestamp is not None:
             msg.timestamp = timestamp
-        node.on_frame(msg, now)
-        for listener in listeners:
-            listener.on_message_received(msg)
+        _feed(node, listeners, msg, now)
         n += 1
         if waiting and until is not None and until(msg):
             waiting = False
@@ -136,11 +141,6 @@ class RealtimeScheduler:
     def now(self) -> float:
         return self.clock() - self.start_time
 
-    def _feed(self, msg: can.Message, now: float) -> None:
-        self.node.on_frame(msg, now)
-        for listener in self.listeners:
-            listener.on_message_received(msg)
-
     def run(self, duration: float | None = None) -> TickStats:
         # Clock reads are kept to three per tick plus one per received frame: on a platform where a system
         # call is expensive (User-Mode Linux: ~60 us each, measured) they are a large part of the budget.
@@ -164,7 +164,7 @@ class RealtimeScheduler:
                 now = clock() - start
                 drained = msg is None
                 if msg is not None:
-                    self._feed(msg, now)
+                    _feed(self.node, self.listeners, msg, now)
                 continue
             late = now - due
             if late >= period:

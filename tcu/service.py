@@ -182,7 +182,7 @@ class TcuCore:
         self.bus_error_hold = 0.05
         self._slip_filter = FirstOrderFilter(self.ENTRY_FILTER_POLE)
         self._slip_rate_filter = FirstOrderFilter(self.ENTRY_FILTER_POLE)
-        self._engage_slip = math.nan
+        self._entry_filters_primed = False
         self._entry_target: float | None = None
 
     # -- receive ---------------------------------------------------------------------------------------
@@ -288,10 +288,10 @@ class TcuCore:
         """Slip ``entry_lead`` s ahead, from the low-passed slip and its low-passed rate (rad/s)."""
         lp, rate = self._slip_filter, self._slip_rate_filter
         p = self.ENTRY_FILTER_POLE
-        if math.isnan(self._engage_slip):
+        if not self._entry_filters_primed:
             lp.reset(p * slip)
             rate.reset(0.0)
-            self._engage_slip = slip
+            self._entry_filters_primed = True
         prev = lp.y
         lp.step(p * slip, dt)
         rate.step(p * (lp.y - prev) / dt, dt)
@@ -361,7 +361,7 @@ class TcuCore:
             out = stage.ramp_to(0.0, cfg.release_rate, dt)
         elif self.state == TccState.OPEN:  # enabled and healthy
             self.state = TccState.ENGAGING
-            self._engage_slip = math.nan
+            self._entry_filters_primed = False
             out = stage.ramp_to(max(stage.pressure, stage.p_stroke), cfg.release_rate, dt)
         elif self.state == TccState.ENGAGING:
             out = stage.ramp_to(cfg.entry_pressure_max, cfg.engage_rate, dt, floor=stage.p_stroke)
