@@ -436,16 +436,19 @@ def run_injector_node(
     inj = Injector(contract, fs.specs, seed)
     t0 = time.monotonic()
     due = 0.0
-    while duration is None or time.monotonic() - t0 < duration:
-        msg = bus.recv(timeout=max(0.0, due - (time.monotonic() - t0)))
-        if msg is not None and msg.arbitration_id == inj.speed_id:
-            inj.history.append((time.monotonic() - t0, msg))  # what `replay` re-sends later
-        if time.monotonic() - t0 < due:
-            continue
-        for out in inj.emulator([], due):
-            try:
-                bus.send(out)
-            except (can.CanError, OSError):
-                inj.injected["send_failures"] += 1
-        due += 1e-3
+    try:
+        while duration is None or time.monotonic() - t0 < duration:
+            msg = bus.recv(timeout=max(0.0, due - (time.monotonic() - t0)))
+            if msg is not None and msg.arbitration_id == inj.speed_id:
+                inj.history.append((time.monotonic() - t0, msg))  # what `replay` re-sends later
+            if time.monotonic() - t0 < due:
+                continue
+            for out in inj.emulator([], due):
+                try:
+                    bus.send(out)
+                except (can.CanError, OSError):
+                    inj.injected["send_failures"] += 1
+            due += 1e-3
+    except KeyboardInterrupt:
+        pass  # Ctrl-C is the documented way to end an open-ended run; what was injected is still reported
     return inj.injected

@@ -116,12 +116,9 @@ def cmd_inject(args: argparse.Namespace) -> int:
     bus = open_bus(args.interface, args.channel, args.bitrate)
     try:
         counts = run_injector_node(args.faults, bus, contract, args.seed, args.duration)
-    except KeyboardInterrupt:
-        counts = None
     finally:
         bus.shutdown()
-    if counts is not None:
-        print(json.dumps(dict(counts)))
+    print(json.dumps(dict(counts)))
     return 0
 
 
@@ -137,13 +134,17 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="tcc-study", description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="command", required=True)
     r = sub.add_parser("run", help="one closed-loop run on the virtual bus, lockstep")
-    r.add_argument("--controller", choices=CONTROLLERS, default="idobc")
+    r.add_argument("--controller", choices=CONTROLLERS, default="idobc", help="default: idobc")
     r.add_argument("--level", type=float, default=0.0, metavar="PCT", help="thesis disturbance, %% of state RPM")
-    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--seed", type=int, default=0, help="seeds the disturbance, sensor noise and mismatch")
     r.add_argument("--duration", type=float, help="seconds (default: the scenario's)")
-    r.add_argument("--scenario", default="thesis")
-    r.add_argument("--mismatch", type=float, default=0.0, metavar="PCT")
-    r.add_argument("--torque-signal-error", type=float, default=0.0, metavar="PCT")
+    r.add_argument("--scenario", default="thesis", help="a built-in name (thesis, cruise, step) or a JSON file")
+    r.add_argument(
+        "--mismatch", type=float, default=0.0, metavar="PCT", help="scale each plant parameter by 1 + U(-PCT, PCT)/100"
+    )
+    r.add_argument(
+        "--torque-signal-error", type=float, default=0.0, metavar="PCT", help="bias of the engine-torque signal, %%"
+    )
     r.add_argument(
         "--cancellation",
         choices=("steady", "pinv"),
@@ -156,29 +157,33 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--json", action="store_true", help="print the metric set as one JSON object")
     r.set_defaults(func=cmd_run)
     s = sub.add_parser("sweep", help="controllers x levels x seeds x plants")
-    s.add_argument("--controllers", default=",".join(("dopc", "ddobc", "idobc", "pi")))
-    s.add_argument("--levels", default="0,10,25,50,100")
-    s.add_argument("--seeds", type=int, default=3)
-    s.add_argument("--plants", default="thesis,nonlinear")
-    s.add_argument("--mismatch", type=float, default=0.0, metavar="PCT")
-    s.add_argument("--torque-signal-errors", default="0", metavar="PCTS")
-    s.add_argument("--duration", type=float)
+    s.add_argument("--controllers", default=",".join(("dopc", "ddobc", "idobc", "pi")), help="comma list")
+    s.add_argument("--levels", default="0,10,25,50,100", metavar="PCTS", help="disturbance levels, comma list")
+    s.add_argument("--seeds", type=int, default=3, metavar="N", help="seeds 0..N-1 per cell (default 3)")
+    s.add_argument("--plants", default="thesis,nonlinear", help="comma list of thesis, nonlinear")
+    s.add_argument(
+        "--mismatch", type=float, default=0.0, metavar="PCT", help="plant parameter mismatch (nonlinear plant)"
+    )
+    s.add_argument(
+        "--torque-signal-errors", default="0", metavar="PCTS", help="engine-torque signal biases, comma list"
+    )
+    s.add_argument("--duration", type=float, help="seconds per run (default: the scenario's)")
     s.add_argument("--workers", type=int, default=0, help="local processes (default: one per core)")
     s.add_argument("--scheduler", metavar="ADDRESS", help="run on a Dask distributed scheduler")
-    s.add_argument("--no-progress", action="store_true")
-    s.add_argument("--out", required=True, metavar="DIR")
+    s.add_argument("--no-progress", action="store_true", help="no progress bar")
+    s.add_argument("--out", required=True, metavar="DIR", help="results.csv, summary, figures")
     s.set_defaults(func=cmd_sweep)
     from tcu.cli import add_bus_options
 
     inj = sub.add_parser("inject", help="standalone injector node on a live bus (additive fault sets)")
     add_bus_options(inj)
-    inj.add_argument("--faults", required=True, metavar="NAME")
-    inj.add_argument("--duration", type=float)
+    inj.add_argument("--faults", required=True, metavar="NAME", help="an additive built-in fault set")
+    inj.add_argument("--duration", type=float, help="seconds (default: until interrupted)")
     inj.add_argument("--seed", type=int, default=0)
-    inj.add_argument("--dbc")
+    inj.add_argument("--dbc", metavar="FILE", help="the CAN contract (default: the embedded one)")
     inj.set_defaults(func=cmd_inject)
     f = sub.add_parser("faults", help="list the built-in fault sets")
-    f.add_argument("--list", action="store_true")
+    f.add_argument("--list", action="store_true", help="the default; kept for the documented spelling")
     f.set_defaults(func=cmd_faults)
     return p
 

@@ -246,3 +246,26 @@ def test_a_million_random_and_mutated_frames_are_all_classified(contract):
         rx.receive(msg, i * 1e-4)
     assert sum(rx.counts.values()) == n
     assert all(isinstance(c, Classification) for c in rx.counts)
+
+
+def test_injector_node_interrupted_returns_what_it_injected(contract):
+    """Ctrl-C ends an open-ended injector run (no --duration): the node returns its counts, not the
+    KeyboardInterrupt, so `tcc-study inject` can print them.  Fails if the interrupt escapes."""
+    from collections import Counter
+
+    from plant_emulator.faults import run_injector_node
+
+    class InterruptedBus:
+        calls = 0
+
+        def recv(self, timeout=None):
+            self.calls += 1
+            if self.calls > 3:
+                raise KeyboardInterrupt
+            return None
+
+        def send(self, msg):
+            pass
+
+    counts = run_injector_node("flood-random", InterruptedBus(), contract, seed=0, duration=None)
+    assert isinstance(counts, Counter)
