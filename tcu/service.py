@@ -16,7 +16,14 @@ No state change makes a pressure step: OPEN and FAIL_SAFE ramp down, ENGAGING ra
 present pressure, and SLIP starts its controller bumplessly from the pressure in force.
 
 Plausibility rules (documented; constants in :class:`TcuConfig`):
-* turbine faster than pump by more than ``max_reverse_slip_rpm`` (drive: the pump drives the turbine);
+* turbine faster than pump by more than ``max_reverse_slip_rpm`` *in drive*: while the engine-torque
+  signal has reported at least ``drive_torque_min`` without a break for ``reverse_slip_settle``.  In
+  coast (tip-out, overrun, engine at idle) the turbine drives the pump and a reverse slip of hundreds of
+  RPM is physics, not a sensor fault (measured: -400 RPM with the engine at idle, thesis scenario on a
+  30 %-mismatched plant, where an unconditional rule sent a healthy TCU to FAIL_SAFE).  In drive the
+  engine torque and the fluid torque both pull the pump up to the turbine: with the nominal engine +
+  pump inertia (0.19 kg m^2) 40 N·m closes ~1000 RPM of reverse slip in 0.5 s, so a tip-in from coast
+  has passed by the time the rule applies;
 * a speed step larger than ``max_accel`` x the time since the last accepted sample (at least one tick):
   a tooth-count glitch or a missing tooth.  The sample is replaced by the previous one and counted;
   ``implausible_after`` in a row latch the fault;
@@ -88,6 +95,11 @@ class TcuConfig:
     recovery_time: float = 0.1
     """Valid, plausible input needed before leaving FAIL_SAFE, s."""
     max_reverse_slip_rpm: float = 200.0
+    """Turbine faster than pump by more than this (RPM) is implausible in drive (see the module doc)."""
+    drive_torque_min: float = 40.0
+    """Engine torque (N·m) at and above which the engine drives the pump."""
+    reverse_slip_settle: float = 0.5
+    """Drive lasting this long (s) before a reverse slip counts as implausible: a tip-in's settling time."""
     max_accel: float = 5000.0
     """Largest plausible shaft acceleration, rad/s^2 (firing pulses reach ~500 rad/s^2)."""
     implausible_after: int = 3
@@ -112,6 +124,8 @@ class TcuConfig:
             "entry_pressure_max",
             "recovery_time",
             "max_reverse_slip_rpm",
+            "drive_torque_min",
+            "reverse_slip_settle",
             "max_accel",
             "dropout_rpm",
             "stale_after",
@@ -168,6 +182,7 @@ class TcuCore:
         self.pressure = 0.0
         self.last_time: float | None = None
         self._healthy_since: float | None = None
+        self._drive_since: float | None = None
         self._last_speeds: tuple[float, float] | None = None
         self._last_speeds_time = 0.0
         self._implausible_run = 0
@@ -224,7 +239,17 @@ class TcuCore:
             turbine > cfg.stale_min_rpm and now - since_t >= limit
         )
 
-    def _read_speeds(self, now: float) -> bool:
+    def _in_drive(self, engine_torque: float, now: float) -> bool:
+        """Whether the engine has driven (torque >= ``drive_torque_min``) for ``reverse_slip_settle``."""
+        cfg = self.config
+        if not engine_torque >= cfg.drive_torque_min:  # NaN (invalid signal) is not drive either
+            self._drive_since = None
+            return False
+        if self._drive_since is None:
+            self._drive_since = now
+        return now - self._drive_since >= cfg.reverse_slip_settle - 1e-9
+
+    def _read_speeds(self, now: float, in_drive: bool) -> bool:
         """Update ``omega_p/omega_t`` from a fresh speed frame; return plausibility of the sample."""
         st = self._speed
         if not st.fresh:
@@ -237,7 +262,7 @@ class TcuCore:
         ok = True
         if v.get("PumpSpeedValid", 1) < 0.5 or v.get("TurbineSpeedValid", 1) < 0.5:
             ok = False
-        if (wt - wp) * RPM_PER_RAD_S > cfg.max_reverse_slip_rpm:
+        if in_drive and (wt - wp) * RPM_PER_RAD_S > cfg.max_reverse_slip_rpm:
             ok = False
         dropout = cfg.dropout_rpm * RAD_S_PER_RPM
         if (wp <= 0.0 and wt > dropout) or (wt <= 0.0 and wp > dropout):
@@ -324,7 +349,8 @@ class TcuCore:
         self.last_time = now
         self.counters.ticks += 1
         self.rx.update(now)
-        plausible = self._read_speeds(now)
+        engine_torque = self._engine_torque()
+        plausible = self._read_speeds(now, self._in_drive(engine_torque, now))
         faults = self.faults & Fault.FOREIGN_COMMAND
         if not self._speed.valid:
             faults |= Fault.SENSOR_INVALID
@@ -332,7 +358,6 @@ class TcuCore:
             faults |= Fault.IMPLAUSIBLE_SENSOR
         if now < self._bus_error_until:
             faults |= Fault.BUS_ERROR
-        engine_torque = self._engine_torque()
         if not math.isfinite(engine_torque):
             faults |= Fault.ENGINE_TORQUE_INVALID
         enabled, target = self._tester_request()

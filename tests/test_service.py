@@ -15,7 +15,9 @@ class Feeder:
     def __init__(self, contract):
         self.tx = Transmitter(contract, ["SPEED_SENSORS", "ENGINE_TORQUE", "TESTER_REQUEST"])
 
-    def frames(self, now=0.0, pump=1500.0, turbine=1450.0, enable=1.0, target=50.0, torque=True, ripple=True):
+    def frames(
+        self, now=0.0, pump=1500.0, turbine=1450.0, enable=1.0, target=50.0, torque=True, ripple=True, engine_nm=60.0
+    ):
         if ripple:  # what real wheels read: firing ripple and pitch errors move every sample (RPM)
             pump += 3.0 * math.sin(2 * math.pi * 45 * now)
             turbine += 1.0 * math.sin(2 * math.pi * 45 * now + 1.0)
@@ -26,7 +28,7 @@ class Feeder:
             )
         ]
         if torque:
-            out.append(self.tx.frame("ENGINE_TORQUE", {"EngineTorque": 60.0, "EngineTorqueValid": 1.0}))
+            out.append(self.tx.frame("ENGINE_TORQUE", {"EngineTorque": engine_nm, "EngineTorqueValid": 1.0}))
         out.append(self.tx.frame("TESTER_REQUEST", {"SlipControlEnable": enable, "SlipTargetRequest": target}))
         return out
 
@@ -96,8 +98,29 @@ def test_implausible_speeds_are_held_then_latched(contract):
     run(core, feeder, 0.001, t0=0.2, pump=3000)  # one tooth-count glitch: a 1500 RPM jump in 1 ms
     assert core.omega_p == before and core.counters.implausible_samples == 1
     assert core.state != TccState.FAIL_SAFE
-    run(core, feeder, 0.005, t0=0.201, pump=1400, turbine=1700)  # turbine 300 RPM faster than pump
-    assert core.faults & Fault.IMPLAUSIBLE_SENSOR and core.state == TccState.FAIL_SAFE
+
+
+def test_reverse_slip_is_implausible_in_drive_and_physics_in_coast(contract):
+    """Pass: turbine 300 RPM faster than pump latches IMPLAUSIBLE_SENSOR after the engine has delivered
+    60 N·m for over ``reverse_slip_settle``; the same speeds with the engine at -10 N·m (coast), and in
+    the first ``reverse_slip_settle`` of a tip-in from coast, are plausible: no fault, no fail-safe."""
+    cfg = TcuConfig(controller="pi", always_enabled=True)
+    drive = TcuCore(cfg, contract)
+    feeder = Feeder(contract)
+    run(drive, feeder, 0.6)
+    assert drive.state == TccState.SLIP
+    run(drive, feeder, 0.005, t0=0.6, pump=1400, turbine=1700)
+    assert drive.faults & Fault.IMPLAUSIBLE_SENSOR and drive.state == TccState.FAIL_SAFE
+
+    coast = TcuCore(cfg, contract)
+    feeder = Feeder(contract)
+    run(coast, feeder, 1.0, pump=1300, turbine=1600, engine_nm=-10.0)
+    assert coast.counters.implausible_samples == 0 and coast.counters.failsafe_entries == 0
+    tip_in = cfg.reverse_slip_settle - 0.05
+    run(coast, feeder, tip_in, t0=1.0, pump=1300, turbine=1600, engine_nm=60.0)
+    assert coast.counters.implausible_samples == 0 and coast.counters.failsafe_entries == 0
+    run(coast, feeder, 0.1, t0=1.0 + tip_in, pump=1300, turbine=1600, engine_nm=60.0)
+    assert coast.faults & Fault.IMPLAUSIBLE_SENSOR and coast.state == TccState.FAIL_SAFE
 
 
 def test_the_speed_step_limit_grows_with_the_time_since_the_last_sample(contract):
