@@ -54,11 +54,27 @@ class PlantConfig:
             raise ConfigError("plant: initial slip must be > 0 and below the pump speed")
 
 
-def perturbed(model: NominalModel, pct: float, seed: int) -> NominalModel:
+PERTURBATION_DRAWS = 100
+"""Most draws :func:`perturbed` makes before it gives up on finding a working converter."""
+
+
+def perturbed(
+    model: NominalModel, pct: float, seed: int, operating_point: tuple[float, float] | None = None
+) -> NominalModel:
     """The nominal model with every physical parameter scaled by ``1 + U(-pct, pct)/100`` (seeded).
 
     Angles are perturbed by the same relative amount; the linearization constant is not (it is a
     design choice of the TCU, not a property of the plant).
+
+    Independent draws can make a torus that is not a converter: from 20 % on, some seeds give a stator
+    radius so far beyond the turbine's that the pressure head is negative at every flow and nothing
+    circulates (seed 5 at 20 %: stator 0.077 m against turbine 0.054 m).  Such a draw is rejected and the
+    whole model drawn again from the same seeded stream, so the plant stays a pure function of
+    ``(pct, seed, operating_point)`` and every seed that was physical keeps its plant.  Physical means:
+    steady forward flow and a positive pump torque at 1500 RPM at stall and at a speed ratio of 0.5,
+    and at ``operating_point`` (pump, turbine rad/s: the plant starts there in steady state).  Nearer
+    coupling a mismatched torus may stop circulating early (seed 0 at 30 %: no steady flow at a speed
+    ratio of 0.9); the dynamic model runs through that, so it is not rejected.
     """
     if not (math.isfinite(pct) and 0.0 <= pct < 100.0):
         raise ConfigError(f"mismatch must be in 0..100 %, got {pct!r}")
@@ -74,11 +90,24 @@ def perturbed(model: NominalModel, pct: float, seed: int) -> NominalModel:
             changes[name] = value * (1.0 + float(rng.uniform(-pct, pct)) / 100.0)
         return replace(obj, **changes)
 
-    return NominalModel(
-        converter=scale(model.converter, ("q_linearization",)),
-        clutch=scale(model.clutch, ("p_max",)),
-        driveline=scale(model.driveline, ("gravity",)),
-    )
+    for _ in range(PERTURBATION_DRAWS):
+        candidate = NominalModel(
+            converter=scale(model.converter, ("q_linearization",)),
+            clutch=scale(model.clutch, ("p_max",)),
+            driveline=scale(model.driveline, ("gravity",)),
+        )
+        if _is_working_converter(candidate.converter, operating_point):
+            return candidate
+    raise ConfigError(f"mismatch {pct} %: no working converter in {PERTURBATION_DRAWS} draws; use a smaller mismatch")
+
+
+def _is_working_converter(tc: TorqueConverterParams, operating_point: tuple[float, float] | None) -> bool:
+    ref = rpm_to_rad_s(1500.0)
+    points = [(ref, 0.0), (ref, 0.5 * ref), *([operating_point] if operating_point else [])]
+    try:
+        return all(steady_point(tc, wp, wt).pump_torque > 0.0 for wp, wt in points)
+    except ConfigError:
+        return False
 
 
 @dataclass

@@ -24,7 +24,7 @@ from plant_emulator.scenario import Scenario, load_scenario
 from tcu.codec import Classification, Contract, Receiver, Transmitter
 from tcu.errors import ConfigError
 from tcu.params import NominalModel
-from tcu.units import PA_PER_KPA, RPM_PER_RAD_S
+from tcu.units import PA_PER_KPA, RPM_PER_RAD_S, rpm_to_rad_s
 
 
 @dataclass(frozen=True)
@@ -57,7 +57,15 @@ class EmulatorConfig:
     def plant_config(self) -> PlantConfig:
         sc = self.scenario
         return PlantConfig(
-            model=perturbed(self.nominal, self.mismatch_pct, self.seed),
+            model=perturbed(
+                self.nominal,
+                self.mismatch_pct,
+                self.seed,
+                operating_point=(
+                    rpm_to_rad_s(sc.initial_pump_rpm),
+                    rpm_to_rad_s(sc.initial_pump_rpm - sc.initial_slip_rpm),
+                ),
+            ),
             initial_pump_rpm=sc.initial_pump_rpm,
             initial_slip_rpm=sc.initial_slip_rpm,
             level_pct=self.level_pct,

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import scipy.optimize
 
+from tcu.errors import ConfigError
 from tcu.params import TorqueConverterParams
 
 
@@ -96,7 +97,15 @@ def steady_point(tc: TorqueConverterParams, omega_p: float, omega_t: float) -> S
     def residual(q: float) -> float:
         return model.fluid_torques(omega_p, omega_t, stator_speed(q), q)[3]
 
-    q = float(scipy.optimize.brentq(residual, 1e-9, 1.0, xtol=1e-12))
+    lo, hi = 1e-9, 1.0
+    if not residual(lo) > 0.0 > residual(hi):
+        # the head at zero flow is not positive: no forward circulation at these speeds.  Happens for a
+        # torus whose radii or angles are out of proportion (e.g. a stator radius far beyond the turbine's)
+        raise ConfigError(
+            f"converter has no steady forward flow at pump {omega_p * 30 / math.pi:.0f} RPM, turbine "
+            f"{omega_t * 30 / math.pi:.0f} RPM: its geometry (radii, blade angles) is not a working converter"
+        )
+    q = float(scipy.optimize.brentq(residual, lo, hi, xtol=1e-12))
     ws = stator_speed(q)
     tau_p, tau_t, _tau_s, _ = model.fluid_torques(omega_p, omega_t, ws, q)
     return SteadyPoint(omega_p, omega_t, ws, q, -tau_p, tau_t, ws <= 0.0)

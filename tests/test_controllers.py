@@ -62,3 +62,42 @@ def test_thesis_form_controllers_track_three_speeds(name):
         u = core.step(x, r, u, 0, dt)
         x = x + dt * (m.A @ x + u + E)
     assert np.max(np.abs(x - r)) / RPM < 0.5
+
+
+def test_band_below_the_kiss_point_in_drive_only():
+    """A negative torque request goes below the nominal stroke pressure down to (1 - tolerance) of it in
+    drive, never in coast; the capacity fed back there is 0 (the nominal clutch carries nothing)."""
+    from tcu.controllers.output_stage import OutputStage
+    from tcu.params import ClutchParams
+
+    stage = OutputStage(ClutchParams(), stroke_tolerance=0.25)
+    stage.reset(stage.p_stroke)
+    outs = [stage.step(-1e3, 1e-3) for _ in range(10)]
+    assert outs[-1].pressure == pytest.approx(0.75 * stage.p_stroke) and outs[-1].saturation == -1
+    assert all(o.applied_torque == 0.0 for o in outs)
+    mild = stage.torque_to_pressure(-3.0)
+    assert 0.75 * stage.p_stroke < mild < stage.p_stroke  # linear, not a jump to the floor
+    coast = OutputStage(ClutchParams(), stroke_tolerance=0.25)
+    coast.reset(coast.p_stroke)
+    out = coast.step(-1e3, 1e-3, drive=False)
+    assert out.pressure == coast.p_stroke and out.saturation == -1
+
+
+def test_a_low_kiss_point_does_not_drag_the_slip_to_lockup(monkeypatch):
+    """Pass: on a plant whose real kiss point is 40 kPa against the TCU's nominal 50 kPa (30 % mismatch,
+    seed 0, cruise, 10 % disturbance), the band below the kiss point keeps lock-ups at <= 3; floored at
+    the nominal kiss point the same run has many times more (measured 37): the clutch drags the slip
+    through zero while the controller asks for less torque than the floor gives."""
+    import functools
+
+    from tcc_tools import runner
+    from tcc_tools.runner import RunSpec, run_closed_loop
+    from tcu.controllers.slip import ControllerConfig
+
+    spec = RunSpec(controller="idobc", level_pct=10.0, seed=0, mismatch_pct=30.0, scenario="cruise")
+    with_band = run_closed_loop(spec).metrics
+    monkeypatch.setattr(runner, "ControllerConfig", functools.partial(ControllerConfig, stroke_tolerance=0.0))
+    floored = run_closed_loop(spec).metrics
+    print(f"low kiss point: lock-ups {with_band['lockup_events']} with the band, {floored['lockup_events']} floored")
+    assert with_band["lockup_events"] <= 3 and floored["lockup_events"] >= 4 * max(with_band["lockup_events"], 1)
+    assert with_band["tracking_rms_rpm"] < floored["tracking_rms_rpm"]

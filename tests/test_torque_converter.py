@@ -61,3 +61,31 @@ def test_stator_never_negative_in_a_dynamic_run():
         plant.step(1e-3, 0.0 if k < 1000 else 1.5e5)
         lows.append(plant.state.omega_s)
     assert min(lows) >= 0.0
+
+
+def test_a_torus_that_cannot_circulate_is_a_clear_error():
+    """A stator radius far beyond the turbine's gives a negative head at every flow: ConfigError with
+    the speeds, not scipy's bracketing ValueError."""
+    from dataclasses import replace
+
+    from tcu.errors import ConfigError
+
+    odd = replace(TC, r_stator=2.0 * TC.r_turbine)
+    with pytest.raises(ConfigError, match="no steady forward flow at pump 1500 RPM"):
+        steady_point(odd, 1500 * RPM, 1200 * RPM)
+
+
+@pytest.mark.parametrize("pct", [20.0, 30.0])
+def test_every_mismatched_plant_is_a_working_converter_at_its_start(pct):
+    """Pass: 40 seeds per level (seed 5 at 20 % drew a non-circulating torus and crashed before the
+    redraw): every perturbed model has steady forward flow at the thesis start, builds a Plant, and is
+    the same model when drawn again (a pure function of pct, seed and operating point)."""
+    from plant_emulator.plant import perturbed
+    from tcu.params import NominalModel
+
+    start = (1500 * RPM, 1200 * RPM)
+    for seed in range(40):
+        model = perturbed(NominalModel(), pct, seed, operating_point=start)
+        assert model == perturbed(NominalModel(), pct, seed, operating_point=start)
+        assert steady_point(model.converter, *start).q > 0.0
+        Plant(PlantConfig(model=model, seed=seed))

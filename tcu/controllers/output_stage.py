@@ -3,8 +3,23 @@ saturation to [0, p_max], a rate limit, and the saturation sign fed back for ant
 
 (2.5) ``T = mu n r (A p - F_s) tanh(slip/alpha)``.  The TCU inverts the *capacity*
 ``mu n r (A p - F_s)`` and does not divide by ``tanh``: near zero slip that division would command
-full pressure and lock the clutch -- exactly what slip control must avoid.  A torque request <= 0 maps
-to the stroke pressure ``F_s / A`` (zero torque, piston kept filled so the next apply has no dead time).
+full pressure and lock the clutch -- exactly what slip control must avoid.
+
+Below the stroke pressure.  The nominal stroke (kiss) pressure ``F_s / A`` is a calibration, and a
+return spring's preload and a piston's area vary from part to part.  If the real kiss point is lower,
+the nominal stroke pressure already carries torque, and a stage floored there cannot take it away: on a
+30 %-mismatched plant (kiss point 40 kPa against 50 kPa nominal) every controller sat on that floor for
+~2 s while the clutch dragged the slip through zero (measured: 39-45 lock-ups).  So a negative torque
+request extends the inverse linearly below ``F_s / A``, down to ``(1 - stroke_tolerance) F_s / A``: on
+the nominal clutch that band carries no torque (the capacity fed back to the controller is 0 there, so
+the observers see what the nominal clutch does), on a clutch with a lower kiss point it is the authority
+the controller needs.  The floor keeps the piston stroked, so the next apply has no fill dead time.
+
+Only in drive (slip >= 0).  With negative slip (coast: the turbine drives the engine) the clutch torque
+of (2.5) changes sign with ``tanh``, and less capacity no longer raises the slip, it deepens the coast.
+There the floor stays at the nominal kiss point (measured, 20 % mismatch, 25 % disturbance, 6 seeds: an
+extension in coast too left an engine that had fallen 900 RPM below the turbine without the clutch's
+drag to pull it back, and doubled the mean RMS error).
 """
 
 from __future__ import annotations
@@ -31,13 +46,24 @@ class StageOutput:
 class OutputStage:
     """Pure object; ``step(torque_request, dt)``."""
 
-    def __init__(self, clutch: ClutchParams, rate_limit: float = 100e5, p_max: float | None = None) -> None:
+    def __init__(
+        self,
+        clutch: ClutchParams,
+        rate_limit: float = 100e5,
+        p_max: float | None = None,
+        stroke_tolerance: float = 0.25,
+    ) -> None:
         if not (math.isfinite(rate_limit) and rate_limit > 0):
             raise ConfigError(f"output stage rate limit must be > 0 Pa/s, got {rate_limit!r}")
+        if not (math.isfinite(stroke_tolerance) and 0.0 <= stroke_tolerance < 1.0):
+            raise ConfigError(f"output stage stroke tolerance must be in [0, 1), got {stroke_tolerance!r}")
         self.clutch = clutch
         self.rate_limit = rate_limit
         self.p_max = clutch.p_max if p_max is None else p_max
         self.p_stroke = clutch.spring_force / clutch.piston_area
+        """Nominal stroke (kiss) pressure ``F_s / A``, Pa."""
+        self.p_floor = (1.0 - stroke_tolerance) * self.p_stroke
+        """Lowest pressure in slip control, Pa: the nominal kiss point less its part-to-part tolerance."""
         self._k = clutch.torque_per_newton * clutch.piston_area  # N·m per Pa above stroke
         self.pressure = 0.0
 
@@ -45,19 +71,22 @@ class OutputStage:
         self.pressure = min(max(pressure, 0.0), self.p_max) if math.isfinite(pressure) else 0.0
 
     def torque_to_pressure(self, torque: float) -> float:
-        """Inverse capacity of (2.5), Pa; ``p_stroke`` for torque <= 0."""
-        return self.p_stroke + max(torque, 0.0) / self._k
+        """Inverse capacity of (2.5), Pa, extended linearly below ``p_stroke`` for torque < 0 (the caller
+        floors it at ``p_floor``)."""
+        return self.p_stroke + torque / self._k
 
     def capacity(self, pressure: float) -> float:
         """Capacity of (2.5) at ``pressure`` Pa, N·m (tanh = 1)."""
         return max(pressure - self.p_stroke, 0.0) * self._k
 
-    def step(self, torque_request: float, dt: float) -> StageOutput:
+    def step(self, torque_request: float, dt: float, drive: bool = True) -> StageOutput:
+        """Pressure for ``torque_request`` N·m after ``dt`` s; ``drive`` (slip >= 0) opens the band below
+        the nominal kiss point."""
         if not math.isfinite(torque_request) or not math.isfinite(dt):
             self.pressure = 0.0
             return StageOutput(0.0, 0.0, -1, True)
         target = self.torque_to_pressure(torque_request)
-        return self.ramp_to(target, self.rate_limit, dt, floor=self.p_stroke)
+        return self.ramp_to(target, self.rate_limit, dt, floor=self.p_floor if drive else self.p_stroke)
 
     def ramp_to(self, target: float, rate: float, dt: float, floor: float = 0.0) -> StageOutput:
         """Move the pressure towards ``target`` Pa at most ``rate`` Pa/s, within [0, p_max]."""

@@ -69,6 +69,9 @@ class ControllerConfig:
     pi_damping: float = 0.9
     rate_limit: float = 100e5
     """Output stage pressure rate limit, Pa/s (100 bar/s)."""
+    stroke_tolerance: float = 0.25
+    """Part-to-part tolerance of the kiss point, fraction of the nominal stroke pressure: slip control may
+    go this far below it (see :mod:`tcu.controllers.output_stage`)."""
 
     def __post_init__(self) -> None:
         for name in ("slip_pole", "svf_pole", "dopc_q_over_r", "pi_bandwidth", "pi_damping", "rate_limit"):
@@ -217,7 +220,7 @@ class SlipController:
             request = float(u[0])
             if isinstance(self.core, PiCore):
                 request += self._feedforward(omega_p, slip_target, engine_torque)
-            out = self.stage.step(request, dt)
+            out = self.stage.step(request, dt, drive=omega_p >= omega_t)
             if out.nonfinite:
                 raise FloatingPointError
         except (FloatingPointError, ValueError, ArithmeticError, np.linalg.LinAlgError):
@@ -256,7 +259,7 @@ def make_slip_controller(
     cfg = config or ControllerConfig()
     model = physical_form(nominal)
     core = physical_core(name, model, cfg)
-    stage = OutputStage(nominal.clutch, rate_limit=cfg.rate_limit)
+    stage = OutputStage(nominal.clutch, rate_limit=cfg.rate_limit, stroke_tolerance=cfg.stroke_tolerance)
     capacity = CapacityMap(nominal.converter) if name == "pi" else None
     return SlipController(name=name, core=core, model=model, stage=stage, feedforward=capacity)
 
