@@ -9,6 +9,14 @@ A 4-stroke engine with ``z`` cylinders fires ``z/2`` times per crank revolution,
 variation.  Defaults: ``c_gas = 1.2`` (the fundamental of a 4-cylinder's gas torque at part load is
 about the mean torque or more), ``A_0 = 30 N·m`` (reciprocating inertia torque's 2nd order at 1500 RPM,
 0.5 kg per cylinder, 45 mm crank radius), ``cov = 0.05`` (typical combustion CoV of IMEP at part load).
+
+Idle governor.  An engine ECU never lets the crank fall through idle because the driver lifted off: its
+idle speed control adds air and advance below idle.  Modelled as a proportional governor on the mean
+torque, ``T_mean = max(T_request, k_idle (n_idle - n))``: inactive above idle (the request wins), it
+holds the crank about ``T/k_idle`` below ``n_idle`` against a load ``T``.  Defaults 700 RPM and
+0.5 N·m/RPM: 10 RPM of droop per 5 N·m, a ~40 ms time constant with the engine + pump inertia.
+Without it a scenario that coasts (a tip-out, or a mismatched plant whose driver asks for little
+torque) stalled the emulated engine to 0 RPM with the converter open.
 """
 
 from __future__ import annotations
@@ -29,6 +37,8 @@ class EngineParams(_Validated):
     gas_pulse_ratio: float = _param(1.2, "-", "fundamental amplitude / mean torque", positive=False)
     pulse_offset: float = _param(30.0, "N m", "inertia-torque 2nd order at ~1500 RPM", positive=False)
     cycle_cov: float = _param(0.05, "-", "cycle-to-cycle amplitude CoV", positive=False)
+    idle_speed: float = _param(700.0 * math.pi / 30.0, "rad/s", "idle speed control target (700 RPM)")
+    idle_gain: float = _param(0.5 * 30.0 / math.pi, "N m s/rad", "idle governor gain (0.5 N m per RPM)")
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -50,6 +60,12 @@ class Engine:
         self._rng = np.random.default_rng(np.random.SeedSequence([self._seed, 0xE9]))
         self._event = -1
         self._gain = 1.0
+
+    def governed(self, request: float, omega: float) -> float:
+        """Mean torque, N·m: the request, or the idle governor's torque at crank speed ``omega`` rad/s
+        if that is larger."""
+        p = self.params
+        return max(request, p.idle_gain * (p.idle_speed - omega))
 
     @property
     def firings_per_rev(self) -> float:

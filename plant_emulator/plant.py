@@ -220,10 +220,12 @@ class Plant:
     def step(self, dt: float, pressure_command: float, engine_mean_torque: float | None = None) -> PlantTruth:
         """Advance by ``dt`` s with the clutch pressure command (Pa) held; return the truth.
 
-        ``engine_mean_torque`` (N·m) overrides the driver model when given (scenario torque profile).
+        ``engine_mean_torque`` (N·m) overrides the driver model when given (scenario torque profile);
+        either is the request the engine's idle governor may raise.
         """
         pressure = self.hydraulics.step(pressure_command, dt)
-        mean = self.driver_torque(dt) if engine_mean_torque is None else engine_mean_torque
+        request = self.driver_torque(dt) if engine_mean_torque is None else engine_mean_torque
+        mean = self.engine.governed(request, self.state.omega_p)
         self.engine_mean = mean
         d = self.disturbance.step(dt)
         tc = self.converter

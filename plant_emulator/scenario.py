@@ -129,7 +129,7 @@ class Scenario:
         )
 
 
-BUILTIN = ("thesis", "cruise", "step")
+BUILTIN = ("thesis", "cruise", "step", "tipout")
 
 
 def load_scenario(name_or_path: str, duration: float | None = None) -> Scenario:

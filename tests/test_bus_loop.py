@@ -83,3 +83,23 @@ def test_realtime_services_reach_slip_and_exchange_frames(contract):
         f"realtime smoke: TCU {ticks} ticks, {t_sched.stats.missed} missed; emulator {emu.k} ticks, "
         f"{e_sched.stats.missed} missed; step median {t_sched.stats.median_us():.0f} us"
     )
+
+
+@pytest.mark.parametrize("controller", CONTROLLERS)
+def test_tipout_coast_then_tipin_recovers_slip_control(controller):
+    """`tipout`: at 60 N·m in slip control, the engine torque ramps to -15 N·m (coast: the turbine drives
+    the engine) and back to 90 N·m.  Pass: no fail-safe entry (coast is not a sensor fault), the idle
+    governor keeps the engine above 600 RPM, and within 2 s of the tip-in the slip (50 ms mean) is back
+    within 20 RPM of its 50 RPM target and stays there to the end."""
+    res = run_closed_loop(RunSpec(controller=controller, level_pct=10.0, seed=0, scenario="tipout"))
+    d = {k: np.asarray(v) for k, v in res.data.items()}
+    assert res.metrics["failsafe_entries"] == 0
+    coast = (d["t"] > 3.3) & (d["t"] < 5.0)
+    assert d["pump_rpm"][coast].min() > 600.0
+    n = 50
+    slip = np.convolve(d["pump_rpm"] - d["turbine_rpm"], np.ones(n) / n, mode="valid")
+    t = d["t"][n - 1 :]
+    off = np.flatnonzero((t >= 5.0) & (np.abs(slip - 50.0) >= 20.0))
+    recovered_at = t[off[-1]] if off.size else 5.0
+    print(f"{controller} tipout: coast at {d['pump_rpm'][coast].min():.0f} RPM, slip back at {recovered_at:.2f} s")
+    assert recovered_at <= 5.2 + 2.0
