@@ -72,7 +72,9 @@ def perturbed(
     whole model drawn again from the same seeded stream, so the plant stays a pure function of
     ``(pct, seed, operating_point)`` and every seed that was physical keeps its plant.  Physical means:
     steady forward flow and a positive pump torque at 1500 RPM at stall and at a speed ratio of 0.5,
-    and at ``operating_point`` (pump, turbine rad/s: the plant starts there in steady state).  Nearer
+    and at ``operating_point`` (pump, turbine rad/s: the plant starts there in steady state); every
+    blade angle within 85 deg; a stall torque within 0.1-10 x the nominal's (at 50 %, seed 1 drew a
+    turbine inlet at 90 deg: a converter absorbing 0.1 N·m, whose plant diverged in 3 ms).  Nearer
     coupling a mismatched torus may stop circulating early (seed 0 at 30 %: no steady flow at a speed
     ratio of 0.9); the dynamic model runs through that, so it is not rejected.
     """
@@ -96,16 +98,29 @@ def perturbed(
             clutch=scale(model.clutch, ("p_max",)),
             driveline=scale(model.driveline, ("gravity",)),
         )
-        if _is_working_converter(candidate.converter, operating_point):
+        if _is_working_converter(candidate.converter, model.converter, operating_point):
             return candidate
     raise ConfigError(f"mismatch {pct} %: no working converter in {PERTURBATION_DRAWS} draws; use a smaller mismatch")
 
 
-def _is_working_converter(tc: TorqueConverterParams, operating_point: tuple[float, float] | None) -> bool:
+MAX_BLADE_ANGLE = math.radians(85.0)
+"""A blade at 90 deg passes no flow: ``tan`` of the angle is unbounded there."""
+STALL_CAPACITY_RANGE = (0.1, 10.0)
+"""Stall torque, relative to the nominal converter's, of a converter that is the same machine mistaken."""
+
+
+def _is_working_converter(
+    tc: TorqueConverterParams, nominal: TorqueConverterParams, operating_point: tuple[float, float] | None
+) -> bool:
+    angles = (tc.a_pump, tc.a_turbine, tc.a_stator, tc.b_pump, tc.b_turbine, tc.b_stator)
+    if any(abs(a) > MAX_BLADE_ANGLE for a in angles):
+        return False
     ref = rpm_to_rad_s(1500.0)
-    points = [(ref, 0.0), (ref, 0.5 * ref), *([operating_point] if operating_point else [])]
+    points = [(ref, 0.5 * ref), *([operating_point] if operating_point else [])]
     try:
-        return all(steady_point(tc, wp, wt).pump_torque > 0.0 for wp, wt in points)
+        stall = steady_point(tc, ref, 0.0).pump_torque / steady_point(nominal, ref, 0.0).pump_torque
+        lo, hi = STALL_CAPACITY_RANGE
+        return lo <= stall <= hi and all(steady_point(tc, wp, wt).pump_torque > 0.0 for wp, wt in points)
     except ConfigError:
         return False
 

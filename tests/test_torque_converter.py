@@ -104,3 +104,25 @@ def test_idle_governor_holds_a_coasting_engine_above_stall():
     print(f"coasting engine: settles at {settled:.0f} RPM, lowest {min(pump_rpm):.0f} RPM")
     assert 660.0 <= settled <= 700.0 and min(pump_rpm) >= 600.0
     assert plant.engine.governed(-15.0, 1500 * RPM) == -15.0
+
+
+def test_extreme_mismatch_draws_stay_machines_that_integrate():
+    """Pass: at 50 % every one of 12 seeds gives blade angles within 85 deg, a stall torque within
+    0.1-10x the nominal's, and a plant that integrates its first 0.3 s with the clutch open (seed 1 drew
+    a 90 deg turbine inlet, absorbed 0.1 N·m at stall and diverged in 3 ms before those bounds)."""
+    from plant_emulator.plant import perturbed
+    from tcu.params import NominalModel
+
+    nominal = NominalModel()
+    stall = steady_point(nominal.converter, 1500 * RPM, 0.0).pump_torque
+    for seed in range(12):
+        model = perturbed(nominal, 50.0, seed, operating_point=(1500 * RPM, 1200 * RPM))
+        tc = model.converter
+        assert max(
+            abs(a) for a in (tc.a_pump, tc.a_turbine, tc.a_stator, tc.b_pump, tc.b_turbine, tc.b_stator)
+        ) < math.radians(85.0)
+        assert 0.1 <= steady_point(tc, 1500 * RPM, 0.0).pump_torque / stall <= 10.0
+        plant = Plant(PlantConfig(model=model, seed=seed))
+        for _ in range(300):
+            truth = plant.step(1e-3, 0.0)
+        assert math.isfinite(truth.omega_p) and truth.omega_p > 0.0
