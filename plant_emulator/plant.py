@@ -155,8 +155,9 @@ class Plant:
     Overrun (turbine faster than pump, e.g. under a large disturbance with the clutch open) would
     reverse the torus flow, where Hrovat's equations -- written for forward flow, with inlet shock
     losses -- do not apply.  We hold the flow at >= 0: in overrun the fluid then carries no torque and
-    the clutch and the road load decide; that is cruder than a coast-mode converter model, and the
-    metric set only looks at the slip-control phase, where slip stays positive.
+    the clutch, the engine's idle governor and the road load decide; that is cruder than a coast-mode
+    converter model.  Held at zero, ``Q' = 0`` is a constraint (:meth:`TorqueConverter.derivatives`):
+    the shafts and the stator then feel no flow reaction, and the freewheeling stator keeps its speed.
     """
 
     def __init__(self, config: PlantConfig, nominal: NominalModel | None = None) -> None:

@@ -89,13 +89,17 @@ def test_realtime_services_reach_slip_and_exchange_frames(contract):
 def test_tipout_coast_then_tipin_recovers_slip_control(controller):
     """`tipout`: at 60 N·m in slip control, the engine torque ramps to -15 N·m (coast: the turbine drives
     the engine) and back to 90 N·m.  Pass: no fail-safe entry (coast is not a sensor fault), the idle
-    governor keeps the engine above 600 RPM, and within 2 s of the tip-in the slip (50 ms mean) is back
-    within 20 RPM of its 50 RPM target and stays there to the end."""
+    governor keeps the engine above 600 RPM, the stator never turns faster than 1.5x the faster shaft,
+    and within 2 s of the tip-in the slip (50 ms mean) is back within 20 RPM of its 50 RPM target and
+    stays there to the end."""
     res = run_closed_loop(RunSpec(controller=controller, level_pct=10.0, seed=0, scenario="tipout"))
     d = {k: np.asarray(v) for k, v in res.data.items()}
     assert res.metrics["failsafe_entries"] == 0
     coast = (d["t"] > 3.3) & (d["t"] < 5.0)
     assert d["pump_rpm"][coast].min() > 600.0
+    # with the torus flow held at zero the stator feels no flow reaction: it must not run away (it did,
+    # past 3800 RPM, while the clamp on Q had no constraint force)
+    assert (d["stator_rpm"] <= 1.5 * np.maximum(d["pump_rpm"], d["turbine_rpm"])).all()
     n = 50
     slip = np.convolve(d["pump_rpm"] - d["turbine_rpm"], np.ones(n) / n, mode="valid")
     t = d["t"][n - 1 :]

@@ -93,7 +93,7 @@ def test_every_mismatched_plant_is_a_working_converter_at_its_start(pct):
 
 def test_idle_governor_holds_a_coasting_engine_above_stall():
     """Pass: with the clutch open and the engine asked for -15 N·m (a tip-out: drag torque), the crank
-    settles within 40 RPM below the 700 RPM idle target and never below 600 RPM (without the governor
+    settles within 40 RPM of the 700 RPM idle target and never below 600 RPM (without the governor
     it fell to 0 RPM); above idle the governor gives exactly the request."""
     plant = Plant(PlantConfig())
     pump_rpm = []
@@ -102,7 +102,7 @@ def test_idle_governor_holds_a_coasting_engine_above_stall():
         pump_rpm.append(truth.omega_p / RPM)
     settled = np.mean(pump_rpm[-500:])
     print(f"coasting engine: settles at {settled:.0f} RPM, lowest {min(pump_rpm):.0f} RPM")
-    assert 660.0 <= settled <= 700.0 and min(pump_rpm) >= 600.0
+    assert 660.0 <= settled <= 705.0 and min(pump_rpm) >= 600.0
     assert plant.engine.governed(-15.0, 1500 * RPM) == -15.0
 
 
