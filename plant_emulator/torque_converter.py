@@ -141,44 +141,48 @@ class TorqueConverter:
         t_c = self.clutch_torque(pressure, wp - wt)
         fp = tau_p + t_engine - t_c
         ft = tau_t - t_load + t_c
-        if q <= 0.0 and self._flow_derivative(ws, fp, ft, tau_s, f_q) < 0.0:
+        dwp, dwt, dws, dq, reaction, held = self._accelerations(ws, fp, ft, tau_s, f_q)
+        if q <= 0.0 and dq < 0.0:
             # the torus flow is pinned at zero (the integrator allows no reverse circulation): Q' = 0 is
             # then a constraint, and without its rho S Q' reaction the shafts are uncoupled (with Q = 0
             # the fluid torques vanish too).  Integrating the unconstrained Q' while clamping Q fed that
             # reaction to the shafts and ran the freewheeling stator up without bound in coast (measured:
             # ~1.8 RPM per ms, past 3800 RPM on the nominal plant in the tipout scenario).
             held = ws <= 0.0 and tau_s <= 0.0
-            if keep:
-                self.last = ConverterOutputs(tau_p, tau_t, tau_s, -tau_s if held else 0.0, t_c, 0.0, held)
-            return fp / self.j_pump, ft / self.j_turbine, 0.0 if held else tau_s / self.tc.i_stator, 0.0
+            dwp, dwt, dq = fp / self.j_pump, ft / self.j_turbine, 0.0
+            dws, reaction = (0.0, -tau_s) if held else (tau_s / self.tc.i_stator, 0.0)
+        if keep:
+            self.last = ConverterOutputs(tau_p, tau_t, tau_s, reaction, t_c, 0.0, held)
+        return dwp, dwt, dws, dq
+
+    def _accelerations(
+        self, ws: float, fp: float, ft: float, tau_s: float, f_q: float
+    ) -> tuple[float, float, float, float, float, bool]:
+        """``(w_p', w_t', w_s', Q', stator reaction, stator held)`` from the mass matrix of (2.6)-(2.9);
+        the one-way clutch holds the stator (``w_s' = 0``, reaction >= 0) while it is at rest and pushed
+        backwards."""
         if ws <= 0.0:
             m = self._inv_held
-            dwp = m[0][0] * fp + m[0][1] * ft + m[0][2] * f_q
-            dwt = m[1][0] * fp + m[1][1] * ft + m[1][2] * f_q
             dq = m[2][0] * fp + m[2][1] * ft + m[2][2] * f_q
             reaction = self._rho_s_stator * dq - tau_s
             if reaction >= 0.0:
-                if keep:
-                    self.last = ConverterOutputs(tau_p, tau_t, tau_s, reaction, t_c, 0.0, True)
-                return dwp, dwt, 0.0, dq
+                return (
+                    m[0][0] * fp + m[0][1] * ft + m[0][2] * f_q,
+                    m[1][0] * fp + m[1][1] * ft + m[1][2] * f_q,
+                    0.0,
+                    dq,
+                    reaction,
+                    True,
+                )
         m4 = self._inv_free
-        dwp = m4[0][0] * fp + m4[0][1] * ft + m4[0][2] * tau_s + m4[0][3] * f_q
-        dwt = m4[1][0] * fp + m4[1][1] * ft + m4[1][2] * tau_s + m4[1][3] * f_q
-        dws = m4[2][0] * fp + m4[2][1] * ft + m4[2][2] * tau_s + m4[2][3] * f_q
-        dq = m4[3][0] * fp + m4[3][1] * ft + m4[3][2] * tau_s + m4[3][3] * f_q
-        if keep:
-            self.last = ConverterOutputs(tau_p, tau_t, tau_s, 0.0, t_c, 0.0, False)
-        return dwp, dwt, dws, dq
-
-    def _flow_derivative(self, ws: float, fp: float, ft: float, tau_s: float, f_q: float) -> float:
-        """Unconstrained ``Q'`` (m^3/s^2), with the stator held if it is at rest and pushed backwards."""
-        if ws <= 0.0:
-            m = self._inv_held
-            dq = m[2][0] * fp + m[2][1] * ft + m[2][2] * f_q
-            if self._rho_s_stator * dq - tau_s >= 0.0:
-                return dq
-        m4 = self._inv_free
-        return m4[3][0] * fp + m4[3][1] * ft + m4[3][2] * tau_s + m4[3][3] * f_q
+        return (
+            m4[0][0] * fp + m4[0][1] * ft + m4[0][2] * tau_s + m4[0][3] * f_q,
+            m4[1][0] * fp + m4[1][1] * ft + m4[1][2] * tau_s + m4[1][3] * f_q,
+            m4[2][0] * fp + m4[2][1] * ft + m4[2][2] * tau_s + m4[2][3] * f_q,
+            m4[3][0] * fp + m4[3][1] * ft + m4[3][2] * tau_s + m4[3][3] * f_q,
+            0.0,
+            False,
+        )
 
     def substeps(self, pressure: float, dt: float) -> int:
         """Number of RK4 substeps for ``dt`` so that ``h <= max_substep`` and ``h k_clutch <= 1.5``."""
