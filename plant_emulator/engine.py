@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from tcu.params import _param, _Validated
+from tcu.units import RAD_S_PER_RPM, RPM_PER_RAD_S
 
 
 @dataclass(frozen=True)
@@ -37,8 +38,8 @@ class EngineParams(_Validated):
     gas_pulse_ratio: float = _param(1.2, "-", "fundamental amplitude / mean torque", positive=False)
     pulse_offset: float = _param(30.0, "N m", "inertia-torque 2nd order at ~1500 RPM", positive=False)
     cycle_cov: float = _param(0.05, "-", "cycle-to-cycle amplitude CoV", positive=False)
-    idle_speed: float = _param(700.0 * math.pi / 30.0, "rad/s", "idle speed control target (700 RPM)")
-    idle_gain: float = _param(0.5 * 30.0 / math.pi, "N m s/rad", "idle governor gain (0.5 N m per RPM)")
+    idle_speed: float = _param(700.0 * RAD_S_PER_RPM, "rad/s", "idle speed control target (700 RPM)")
+    idle_gain: float = _param(0.5 * RPM_PER_RAD_S, "N m s/rad", "idle governor gain (0.5 N m per RPM)")
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -92,13 +92,14 @@ def perturbed(
             changes[name] = value * (1.0 + float(rng.uniform(-pct, pct)) / 100.0)
         return replace(obj, **changes)
 
+    nominal_stall = steady_point(model.converter, rpm_to_rad_s(1500.0), 0.0).pump_torque
     for _ in range(PERTURBATION_DRAWS):
         candidate = NominalModel(
             converter=scale(model.converter, ("q_linearization",)),
             clutch=scale(model.clutch, ("p_max",)),
             driveline=scale(model.driveline, ("gravity",)),
         )
-        if _is_working_converter(candidate.converter, model.converter, operating_point):
+        if _is_working_converter(candidate.converter, nominal_stall, operating_point):
             return candidate
     raise ConfigError(f"mismatch {pct} %: no working converter in {PERTURBATION_DRAWS} draws; use a smaller mismatch")
 
@@ -110,15 +111,17 @@ STALL_CAPACITY_RANGE = (0.1, 10.0)
 
 
 def _is_working_converter(
-    tc: TorqueConverterParams, nominal: TorqueConverterParams, operating_point: tuple[float, float] | None
+    tc: TorqueConverterParams, nominal_stall: float, operating_point: tuple[float, float] | None
 ) -> bool:
+    """Whether a drawn converter is a working one (see :func:`perturbed`); ``nominal_stall`` is the
+    nominal converter's pump torque at stall and 1500 RPM, N·m."""
     angles = (tc.a_pump, tc.a_turbine, tc.a_stator, tc.b_pump, tc.b_turbine, tc.b_stator)
     if any(abs(a) > MAX_BLADE_ANGLE for a in angles):
         return False
     ref = rpm_to_rad_s(1500.0)
     points = [(ref, 0.5 * ref), *([operating_point] if operating_point else [])]
     try:
-        stall = steady_point(tc, ref, 0.0).pump_torque / steady_point(nominal, ref, 0.0).pump_torque
+        stall = steady_point(tc, ref, 0.0).pump_torque / nominal_stall
         lo, hi = STALL_CAPACITY_RANGE
         return lo <= stall <= hi and all(steady_point(tc, wp, wt).pump_torque > 0.0 for wp, wt in points)
     except ConfigError:

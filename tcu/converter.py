@@ -16,6 +16,7 @@ import scipy.optimize
 
 from tcu.errors import ConfigError
 from tcu.params import TorqueConverterParams
+from tcu.units import RPM_PER_RAD_S
 
 
 class FluidModel:
@@ -102,8 +103,8 @@ def steady_point(tc: TorqueConverterParams, omega_p: float, omega_t: float) -> S
         # the head at zero flow is not positive: no forward circulation at these speeds.  Happens for a
         # torus whose radii or angles are out of proportion (e.g. a stator radius far beyond the turbine's)
         raise ConfigError(
-            f"converter has no steady forward flow at pump {omega_p * 30 / math.pi:.0f} RPM, turbine "
-            f"{omega_t * 30 / math.pi:.0f} RPM: its geometry (radii, blade angles) is not a working converter"
+            f"converter has no steady forward flow at pump {omega_p * RPM_PER_RAD_S:.0f} RPM, turbine "
+            f"{omega_t * RPM_PER_RAD_S:.0f} RPM: its geometry (radii, blade angles) is not a working converter"
         )
     q = float(scipy.optimize.brentq(residual, lo, hi, xtol=1e-12))
     ws = stator_speed(q)
