@@ -10,7 +10,9 @@ from __future__ import annotations
 import argparse
 import contextlib
 import math
+import signal
 import sys
+import threading
 import time
 from collections.abc import Sequence
 
@@ -71,14 +73,32 @@ def run_lockstep(
     timeout: float,
     listeners: list[can.Listener],
     first_timeout: float = 30.0,
+    stop: threading.Event | None = None,
 ) -> tuple[int, int]:
-    """Master of a two-process lockstep: tick, send, wait for the TCU's command, repeat."""
+    """Master of a two-process lockstep: tick, send, wait for the TCU's command, repeat.
+
+    "TCU gone" is judged from the TCU's own command frames only: any other traffic on the bus (a tester,
+    a logger, a third node) neither keeps the loop waiting nor counts as the TCU.  Once the TCU missed a
+    command for ``timeout`` s the scenario plays out without waiting.  ``stop`` ends the loop early."""
     tcu_ids = contract.tx_ids("TCU")
     cmd_id = contract.spec("TCC_COMMAND").frame_id
-    got = deliver(
-        bus, emu, 0.0, listeners, timestamp=0.0, until=lambda m: m.arbitration_id in tcu_ids, timeout=first_timeout
-    )
-    if got == 0:
+    heard = [False]
+
+    def from_tcu(m: can.Message) -> bool:
+        hit = m.arbitration_id in tcu_ids and not m.is_error_frame
+        heard[0] |= hit
+        return hit
+
+    def is_command(m: can.Message) -> bool:
+        hit = m.arbitration_id == cmd_id and not m.is_error_frame and not m.is_extended_id
+        heard[0] |= hit
+        return hit
+
+    try:
+        deliver(bus, emu, 0.0, listeners, timestamp=0.0, until=from_tcu, timeout=first_timeout)
+    except KeyboardInterrupt:  # Ctrl-C or SIGTERM (see main) before the TCU appeared
+        return 0, 0
+    if not heard[0]:
         raise ConfigError(
             f"lockstep: no TCU frame within {first_timeout:.0f} s -- start `tcu --mode lockstep` on the same bus"
         )
@@ -86,23 +106,27 @@ def run_lockstep(
     waiting = True
     late = 0
     k = 0
-    while not emu.finished:
-        now = k * period
-        frames = emu.tick(now)
-        send_all(bus, emu, frames, now, listeners)
-        if waiting:
-            if (
-                deliver(
-                    bus, emu, now, listeners, timestamp=now, until=lambda m: m.arbitration_id == cmd_id, timeout=timeout
-                )
-                == 0
-            ):
-                waiting = False  # the TCU went quiet: play out the scenario without it
-                late += 1
-        else:
-            deliver(bus, emu, now, listeners, timestamp=now)
-        k += 1
+    try:
+        while not emu.finished and not (stop is not None and stop.is_set()):
+            now = k * period
+            frames = emu.tick(now)
+            send_all(bus, emu, frames, now, listeners)
+            if waiting:
+                heard[0] = False
+                deliver(bus, emu, now, listeners, timestamp=now, until=is_command, timeout=timeout)
+                if not heard[0]:
+                    waiting = False  # the TCU went quiet: play out the scenario without it
+                    late += 1
+            else:
+                deliver(bus, emu, now, listeners, timestamp=now)
+            k += 1
+    except KeyboardInterrupt:  # an orderly stop: the caller closes the log and the bus
+        pass
     return k, late
+
+
+def _interrupt(_signum: int, _frame: object) -> None:
+    raise KeyboardInterrupt
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -143,15 +167,19 @@ def main(argv: Sequence[str] | None = None) -> int:
             check_log_path(args.log)
         bus = open_bus(args.interface, args.channel, args.bitrate)
         if args.mode == "lockstep":
-            listeners: list[can.Listener] = [open_logger(args.log)] if args.log else []
+            # simulated time, written from the stated start epoch (tcu.bus.SIM_START_EPOCH)
+            listeners: list[can.Listener] = [open_logger(args.log, simulated=True)] if args.log else []
             t0 = time.perf_counter()
+            old_handler = signal.signal(signal.SIGTERM, _interrupt)  # SIGTERM stops as Ctrl-C does
             try:
                 ticks, late = run_lockstep(bus, emu, contract, args.lockstep_timeout, listeners)
             finally:
+                signal.signal(signal.SIGTERM, old_handler)
                 for listener in listeners:
                     with contextlib.suppress(Exception):
                         listener.stop()
-                bus.shutdown()
+                with contextlib.suppress(Exception):
+                    bus.shutdown()
             if args.verbose:
                 wall = time.perf_counter() - t0
                 print(

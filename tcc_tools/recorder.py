@@ -36,8 +36,9 @@ COLUMNS = (
 @dataclass
 class Recorder:
     """Rows of the signals above, one per truth sample (per sensor sample when there is no truth:
-    ``has_truth`` says which).  ``max_rows`` bounds memory for long logs: when reached, every other row
-    is dropped and only rows at least twice as far apart are kept from then on."""
+    ``has_truth`` says which).  Time ``t`` is the emulator's simulated time from the truth frames, or
+    seconds since the first sensor frame without them.  ``max_rows`` bounds memory for long logs: when
+    reached, every other row is dropped and only rows at least twice as far apart are kept from then on."""
 
     contract: Contract
     rows: list[tuple[float, ...]] = field(default_factory=list)
@@ -78,6 +79,7 @@ class Recorder:
         self._latest["_sim_ms"] = float("nan")
         self._sim_wraps = 0
         self._sim_prev = -1.0
+        self._t_first: float | None = None
 
     @property
     def latest(self) -> dict[str, float]:
@@ -105,6 +107,11 @@ class Recorder:
             self.has_truth = True
         if fid == self._truth_id or (fid == self._sensor_id and not self.has_truth):
             t = float(msg.timestamp)
+            if fid == self._sensor_id:
+                # measured speeds only: time from the first sensor sample (a log's frames carry epoch time)
+                if self._t_first is None:
+                    self._t_first = t
+                t -= self._t_first
             if fid == self._truth_id:
                 # the emulator's own clock (ms, modulo 65.536 s): exact in lockstep, where a capture's
                 # wall-clock timestamps are not the simulated time

@@ -1,7 +1,17 @@
-"""Opening buses and logs the way python-can users expect, with errors a user can act on."""
+"""Opening buses and logs the way python-can users expect, with errors a user can act on.
+
+Log time base (one per file): every frame a log holds carries seconds since the Unix epoch, as python-can
+and can-utils expect.  Real-time runs stamp their frames on the epoch already (the scheduler anchors its
+monotonic clock at the wall-clock time it starts); simulated-time runs (lockstep, ``tcc-study run``) open
+their log with ``simulated=True``: a frame at simulated time t is written at :data:`SIM_START_EPOCH` + t.
+Direction markers (T/R, Tx/Rx) come from ``Message.is_rx``, which the scheduler sets from the node's point
+of view: frames it sent are ``is_rx=False``, frames it received ``is_rx=True``.
+"""
 
 from __future__ import annotations
 
+import errno
+import os
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +36,12 @@ def open_bus(
         if not (isinstance(bitrate, int) and 10_000 <= bitrate <= 8_000_000):
             raise ConfigError(f"bitrate must be a whole number of bit/s in 10000..8000000, got {bitrate!r}")
         options["bitrate"] = bitrate
+    if "interface" not in options and not _python_can_configured():
+        raise ConfigError(
+            "no CAN interface given: use --interface (e.g. --interface socketcan --channel vcan0), set "
+            f"CAN_INTERFACE, or write a python-can config file ({' or '.join(can.util.CONFIG_FILES)}) "
+            "with a [default] section naming the interface"
+        )
     if options.get("interface") in (None, "virtual"):
         options.setdefault("preserve_timestamps", True)
     if options.get("interface") == "socketcan":
@@ -35,13 +51,49 @@ def open_bus(
     try:
         return can.Bus(**options)
     except can.CanInterfaceNotImplementedError as exc:
+        if options.get("interface") == "socketcan" and _no_kernel_can(exc):
+            raise BusError(_NO_CAN_HINT) from exc
         raise BusError(f"CAN interface not available: {exc}") from exc
     except can.CanInitializationError as exc:
         raise BusError(f"cannot open CAN bus {options.get('interface')}:{options.get('channel')}: {exc}") from exc
     except (OSError, ValueError, TypeError, ImportError, NotImplementedError) as exc:
+        if options.get("interface") == "socketcan" and _no_kernel_can(exc):
+            raise BusError(_NO_CAN_HINT) from exc
         iface = options.get("interface", "(from python-can config)")
         chan = options.get("channel", "(none)")
         raise BusError(f"cannot open CAN bus interface={iface} channel={chan}: {exc}") from exc
+
+
+_NO_CAN_HINT = (
+    "this kernel has no SocketCAN support (AF_CAN unavailable): load it with `sudo modprobe vcan` and create "
+    "vcan0 (`sudo ip link add dev vcan0 type vcan && sudo ip link set up vcan0`), or run the command inside "
+    "tools/vcan-sandbox"
+)
+
+
+def _no_kernel_can(exc: BaseException | None) -> bool:
+    """Whether opening socketcan failed because the kernel has no CAN at all (errno 97: no AF_CAN)."""
+    seen = 0
+    while exc is not None and seen < 5:
+        if isinstance(exc, OSError) and exc.errno in (errno.EAFNOSUPPORT, errno.EPROTONOSUPPORT):
+            return True
+        if "Address family not supported" in str(exc):
+            return True
+        exc, seen = exc.__cause__ or exc.__context__, seen + 1
+    return False
+
+
+def _python_can_configured() -> bool:
+    """Whether python-can's own configuration (``CAN_INTERFACE`` or a config file) names an interface."""
+    if os.environ.get("CAN_INTERFACE"):
+        return True
+    try:
+        config = can.util.load_config()
+    except can.CanInterfaceNotImplementedError as exc:
+        return "None" not in str(exc)  # python-can's words for "no interface configured anywhere"
+    except Exception:  # a broken config file: let can.Bus report it in its own words
+        return True
+    return bool(config.get("interface"))
 
 
 def check_log_path(path: str | Path) -> Path:
@@ -54,10 +106,60 @@ def check_log_path(path: str | Path) -> Path:
     return p
 
 
-def open_logger(path: str | Path) -> can.Listener:
-    """A python-can writer chosen by extension (``.log`` = candump -L)."""
+class EpochLogger(can.Listener):
+    """A python-can writer whose frames carry simulated time: each is written (as a copy, the frame
+    itself untouched) at ``start_epoch + msg.timestamp``, so the file has one epoch-anchored time base
+    (candump/canplayer, ``log2asc`` and the ``.asc`` header's date all expect seconds since the epoch)."""
+
+    def __init__(self, writer: can.Listener, start_epoch: float) -> None:
+        self.writer = writer
+        self.start_epoch = float(start_epoch)
+
+    def on_message_received(self, msg: can.Message) -> None:
+        self.writer.on_message_received(
+            can.Message(
+                timestamp=self.start_epoch + (msg.timestamp or 0.0),
+                arbitration_id=msg.arbitration_id,
+                is_extended_id=msg.is_extended_id,
+                is_remote_frame=msg.is_remote_frame,
+                is_error_frame=msg.is_error_frame,
+                channel=msg.channel,
+                dlc=msg.dlc,
+                data=msg.data,
+                is_fd=msg.is_fd,
+                is_rx=msg.is_rx,
+                bitrate_switch=msg.bitrate_switch,
+                error_state_indicator=msg.error_state_indicator,
+                check=False,
+            )
+        )
+
+    def on_error(self, exc: Exception) -> None:
+        self.writer.on_error(exc)
+
+    def stop(self) -> None:
+        self.writer.stop()
+
+
+SIM_START_EPOCH = 1767225600.0
+"""2026-01-01T00:00:00Z: where a simulated-time log's t = 0 is written.  Fixed, so that a seeded run gives a
+byte-identical trace, and so that the logs of the two processes of a lockstep run line up."""
+
+
+def open_logger(path: str | Path, simulated: bool = False, start_epoch: float = SIM_START_EPOCH) -> can.Listener:
+    """A python-can writer chosen by extension (``.log`` = candump -L).
+
+    ``simulated``: the frames carry simulated time (s from the start of the run, lockstep); each is written
+    at ``start_epoch + t``.  Otherwise the frames are already on the epoch (real time)."""
     p = check_log_path(path)
     try:
-        return can.Logger(str(p))
+        writer = can.Logger(str(p))
+    except (ImportError, NotImplementedError) as exc:  # an optional writer's package is missing
+        raise ConfigError(f"cannot write {p}: {str(exc).rstrip('.')}{_install_hint(p)}") from exc
     except (OSError, ValueError) as exc:
-        raise ConfigError(f"cannot open log file {p}: {exc}") from exc
+        raise ConfigError(f"cannot open log file {p}: {exc}{_install_hint(p)}") from exc
+    return EpochLogger(writer, start_epoch) if simulated else writer
+
+
+def _install_hint(p: Path) -> str:
+    return " (.mf4 needs asammdf: pip install 'python-can[mf4]')" if p.suffix.lower() == ".mf4" else ""

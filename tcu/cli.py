@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import logging
 import math
 import signal
 import sys
@@ -22,9 +23,110 @@ from tcu.bus import check_log_path, open_bus, open_logger
 from tcu.codec import Contract
 from tcu.controllers.slip import CONTROLLERS
 from tcu.errors import ConfigError, TccError
+from tcu.faults import FAILSAFE_CAUSES, Fault
 from tcu.scheduler import LockstepScheduler, RealtimeScheduler, send_all
-from tcu.service import TcuConfig, TcuCore
-from tcu.units import RAD_S_PER_RPM
+from tcu.service import TccState, TcuConfig, TcuCore
+from tcu.units import RAD_S_PER_RPM, RPM_PER_RAD_S
+
+log = logging.getLogger("tcu")
+
+
+def package_version() -> str:
+    """The installed distribution's version (``importlib.metadata``), as ``--version`` prints it."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("tcc-hil")
+    except PackageNotFoundError:
+        return "unknown (tcc-hil is not installed: pip install -e .)"
+
+
+def add_version_option(p: argparse.ArgumentParser) -> None:
+    """``--version`` printing ``PROG tcc-hil VERSION`` (every console script has it)."""
+    p.add_argument("--version", action="version", version=f"%(prog)s (tcc-hil) {package_version()}")
+
+
+def setup_logging(verbose: bool) -> None:
+    """Messages of the ``tcu`` logger on stderr: warnings always, state changes with ``-v``."""
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("%(name)s: %(message)s"))
+    root = logging.getLogger("tcu")
+    root.handlers[:] = [handler]
+    root.setLevel(logging.INFO if verbose else logging.WARNING)
+    root.propagate = False
+
+
+def _names(faults: Fault) -> str:
+    return "|".join(f.name or "" for f in Fault if f and f in faults) or "none"
+
+
+class WatchedTcu:
+    """The shell around a :class:`TcuCore` (the core itself logs nothing): after each tick it compares
+    ``state`` and ``faults`` with those before and logs every state transition with its time and cause
+    (``-v``), and -- on python-can's in-process ``virtual`` bus -- warns once when no sensor frame has
+    arrived for ``silent_after`` s."""
+
+    def __init__(self, core: TcuCore, warn_virtual: bool = False, silent_after: float = 2.0) -> None:
+        self.core = core
+        self.warn_virtual = warn_virtual
+        self.silent_after = silent_after
+        self._speed_id = core.contract.spec("SPEED_SENSORS").frame_id
+        self._sensor_seen = False
+        self._start: float | None = None
+        self.transitions: list[tuple[float, str, str, str]] = []
+
+    def on_frame(self, msg: can.Message, now: float) -> Any:
+        if msg.arbitration_id == self._speed_id and not msg.is_error_frame:
+            self._sensor_seen = True
+        return self.core.on_frame(msg, now)
+
+    def report_bus_error(self, now: float) -> None:
+        self.core.report_bus_error(now)
+
+    def report_overruns(self, missed: int) -> None:
+        self.core.report_overruns(missed)
+
+    def tick(self, now: float) -> list[can.Message]:
+        core = self.core
+        before, faults_before = core.state, core.faults
+        frames = core.tick(now)
+        if core.state != before:
+            self._transition(now, before, faults_before)
+        if self.warn_virtual and not self._sensor_seen:
+            if self._start is None:
+                self._start = now
+            elif now - self._start >= self.silent_after:
+                self.warn_virtual = False
+                log.warning(
+                    "no sensor frames for %.0f s on python-can's 'virtual' bus: it connects only buses in the same "
+                    "process; across processes use --interface udp_multicast (pip install 'tcc-hil[multicast]') "
+                    "or socketcan",
+                    self.silent_after,
+                )
+        return frames
+
+    def _transition(self, now: float, before: TccState, faults_before: Fault) -> None:
+        core = self.core
+        after = core.state
+        if after == TccState.FAIL_SAFE:
+            cause = f"fault {_names(core.faults & FAILSAFE_CAUSES)}"
+        elif before == TccState.FAIL_SAFE:
+            cause = f"inputs valid and plausible for {core.config.recovery_time * 1e3:.0f} ms"
+        elif after == TccState.ENGAGING:
+            cause = "slip control requested, inputs healthy"
+        elif after == TccState.SLIP:
+            cause = (
+                f"slip {(core.omega_p - core.omega_t) * RPM_PER_RAD_S:.0f} RPM near the target "
+                f"{core.slip_target * RPM_PER_RAD_S:.0f} RPM (pressure {core.pressure / 1e3:.0f} kPa)"
+            )
+        elif after == TccState.OPEN:
+            cause = "slip control no longer requested" + (
+                " (tester request timed out)" if core.faults & Fault.TESTER_TIMEOUT else ""
+            )
+        else:
+            cause = f"faults {_names(core.faults)}"
+        self.transitions.append((now, before.name, after.name, cause))
+        log.info("t=%.3f s %s -> %s: %s", now, before.name, after.name, cause)
 
 
 def add_bus_options(p: argparse.ArgumentParser) -> None:
@@ -48,7 +150,8 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
         help="log every frame sent and received (.log = candump -L, "
         ".asc, .blf, .trc, .csv: any format python-can writes)",
     )
-    p.add_argument("-v", "--verbose", action="store_true", help="print state changes and a summary")
+    p.add_argument("-v", "--verbose", action="store_true", help="print each state change (time, cause) and a summary")
+    add_version_option(p)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -79,7 +182,8 @@ def run_node(
     """Run ``node`` on ``bus`` with the scheduler ``args.mode`` asks for; orderly stop on signals."""
     listeners: list[can.Listener] = []
     if args.log:
-        listeners.append(open_logger(args.log))
+        # lockstep frames carry simulated time: the log writes it from the stated start epoch
+        listeners.append(open_logger(args.log, simulated=args.mode == "lockstep"))
     if args.mode == "lockstep":
         if trigger_id is None:
             raise ConfigError("lockstep needs a trigger frame")
@@ -98,9 +202,13 @@ def run_node(
             stats = sched.run(args.duration)
         except KeyboardInterrupt:
             stats = sched.stats
-        now = sched.sim_time if isinstance(sched, LockstepScheduler) else sched.now()
+        if isinstance(sched, LockstepScheduler):
+            now, stamp = sched.sim_time, sched.sim_time
+        else:
+            now = sched.now()
+            stamp = sched.epoch0 + now
         if shutdown is not None:
-            send_all(bus, node, shutdown(now), now, listeners)
+            send_all(bus, node, shutdown(now), now, listeners, timestamp=stamp)
     finally:
         signal.signal(signal.SIGTERM, old)
         for listener in listeners:
@@ -119,6 +227,7 @@ def run_node(
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    setup_logging(args.verbose)
     try:
         if args.slip_target is not None and not (math.isfinite(args.slip_target) and 0 < args.slip_target <= 500):
             raise ConfigError(f"--slip-target must be in (0, 500] RPM, got {args.slip_target}")
@@ -145,11 +254,12 @@ def main(argv: Sequence[str] | None = None) -> int:
                 f"send failures {c.tx_failures}"
             )
 
+        watched = WatchedTcu(core, warn_virtual=args.mode == "realtime" and type(bus).__name__ == "VirtualBus")
         return run_node(
             "tcu",
             args,
             bus,
-            core,
+            watched if args.verbose or watched.warn_virtual else core,
             contract.spec("SPEED_SENSORS").frame_id,
             core.shutdown_frames,
             summary,

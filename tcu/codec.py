@@ -5,8 +5,12 @@ E2E CRC and alive counter, the 16-bit E2E data ID, the receive timeout -- comes 
 factor or offset is written anywhere else.
 
 E2E: AUTOSAR Profile 1 (data-ID mode BOTH), as implemented by the maintained ``autosar-e2e`` package:
-CRC-8 SAE J1850 (poly 0x1D, init 0xFF, xor-out 0xFF; check value 0x4B) over the two data-ID bytes and
-the payload without the CRC byte; a 4-bit alive counter 0..14 in the low nibble of byte 1.  A message is
+CRC-8 with the SAE J1850 polynomial 0x1D, MSB first, over [data ID low byte, data ID high byte, payload
+bytes 1..n-1] (the payload without the CRC byte 0), with an *effective start value 0x00 and no final XOR*
+-- Profile 1 chains ``Crc_CalculateCRC8`` calls and XORs with 0xFF at each end, which cancels the
+textbook J1850 init/xor-out 0xFF (check 0x4B; a CRC computed that way is WRONG_CRC here).  Worked example
+and an independent bitwise implementation: ``docs/contract.md``, ``tests/test_contract_e2e.py``.  A 4-bit
+alive counter 0..14 in the low nibble of byte 1.  A message is
 E2E protected when the DBC gives it an ``E2EDataId`` attribute; the codec then requires the signals
 ``*_CRC`` at bits 0..7 and ``*_Counter`` at bits 8..11 (checked at load).
 
@@ -42,8 +46,17 @@ def packaged_dbc_path() -> Path:
 
 
 def crc8_sae_j1850(data: bytes) -> int:
-    """CRC-8 SAE J1850 (0x1D, init 0xFF, xor-out 0xFF) of ``data`` -- AUTOSAR ``Crc_CalculateCRC8``."""
+    """Textbook CRC-8 SAE J1850 (0x1D, init 0xFF, xor-out 0xFF) of ``data`` -- AUTOSAR
+    ``Crc_CalculateCRC8``.  Not the value an E2E frame carries: see :func:`e2e_p01_crc`."""
     return int(e2e_crc.calculate_crc8(bytes(data)))
+
+
+def e2e_p01_crc(data_id: int, payload: bytes | bytearray) -> int:
+    """The CRC byte an E2E Profile 1 frame carries (data-ID mode BOTH), as ``autosar-e2e`` computes it:
+    CRC-8 poly 0x1D, start 0x00, no final XOR over ``[data_id & 0xFF, data_id >> 8, *payload[1:]]``."""
+    buf = bytearray(payload)
+    p01.e2e_p01_protect(buf, data_id, increment_counter=False)
+    return buf[0]
 
 
 class Classification(enum.IntEnum):
@@ -227,7 +240,13 @@ class Contract:
             ranges[s.name] = (float(lo), float(hi))
             raw0 = s.raw_initial if s.raw_initial is not None else 0
             starts[s.name] = float(raw0 * s.scale + s.offset)
-        timeout_cycles = int(_attr(m, "E2ETimeoutCycles") or 10)
+        cycles = _attr(m, "E2ETimeoutCycles")
+        timeout_cycles = 10 if cycles is None else int(cycles)  # 10: no attribute definition at all
+        if timeout_cycles < 1:
+            raise DbcError(
+                f"message {m.name}: E2ETimeoutCycles must be at least 1 (the receive timeout is E2ETimeoutCycles x "
+                f"GenMsgCycleTime), got {cycles}"
+            )
         return MessageSpec(
             message=m,
             frame_id=m.frame_id,

@@ -1,4 +1,5 @@
-"""Fault flags of the TCU status frame (bit values of ``TCU_STATUS.FaultFlags``)."""
+"""Fault flags of the TCU status frame: flag ``1 << i`` is the 1-bit signal ``TCU_STATUS.Fault<Name>`` at bit
+24 + i (:data:`FAULT_SIGNALS` names them; the DBC gives the positions)."""
 
 import enum
 
@@ -26,3 +27,25 @@ class Fault(enum.IntFlag):
 
 
 FAILSAFE_CAUSES = Fault.SENSOR_INVALID | Fault.CONTROLLER_NONFINITE | Fault.BUS_ERROR | Fault.IMPLAUSIBLE_SENSOR
+
+
+def _signal_name(flag: Fault) -> str:
+    return "Fault" + "".join(part.capitalize() for part in (flag.name or "").split("_"))
+
+
+FAULT_SIGNALS: dict[Fault, str] = {f: _signal_name(f) for f in Fault if f}
+"""Each flag's 1-bit signal in ``TCU_STATUS`` (``SENSOR_INVALID`` -> ``FaultSensorInvalid``)."""
+
+
+def fault_signals(faults: Fault) -> dict[str, float]:
+    """The ``TCU_STATUS`` signal values (0/1) of the active ``faults``."""
+    return {name: float(bool(faults & flag)) for flag, name in FAULT_SIGNALS.items()}
+
+
+def faults_from_signals(values: dict[str, float]) -> Fault:
+    """The flags a decoded ``TCU_STATUS`` frame reports (the inverse of :func:`fault_signals`)."""
+    out = Fault.NONE
+    for flag, name in FAULT_SIGNALS.items():
+        if values.get(name, 0) > 0.5:
+            out |= flag
+    return out

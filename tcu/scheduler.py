@@ -7,6 +7,11 @@
   (the TCU ticks on each sensor sample), time = samples x period.  Deterministic, faster than real time.
 
 Nodes have ``on_frame(msg, now)`` and ``tick(now) -> frames``; nothing below reads a clock.
+
+Frames handed to listeners (logs, recorders) are marked from the node's point of view: sent ones
+``is_rx=False``, received ones ``is_rx=True`` (SocketCAN marks every frame from the local host as not
+received, which on vcan0 is every frame).  Their timestamps are on one base per run: simulated time in
+lockstep (a log adds its start epoch, :func:`tcu.bus.open_logger`), the epoch in real time.
 """
 
 from __future__ import annotations
@@ -63,10 +68,15 @@ def send_all(
     now: float,
     listeners: Iterable[can.Listener] = (),
     stats: TickStats | None = None,
+    timestamp: float | None = None,
 ) -> None:
-    """Send frames; a failed send is counted and reported to the node (bus error), never raised."""
+    """Send frames; a failed send is counted and reported to the node (bus error), never raised.
+
+    Each frame is stamped ``timestamp`` (default ``now``: the node's time base) and marked transmitted."""
+    stamp = now if timestamp is None else timestamp
     for msg in frames:
-        msg.timestamp = now
+        msg.timestamp = stamp
+        msg.is_rx = False
         try:
             bus.send(msg)
         except (can.CanError, OSError, ValueError):
@@ -79,8 +89,9 @@ def send_all(
 
 
 def _feed(node: Node, listeners: Iterable[can.Listener], msg: can.Message, now: float) -> None:
-    """One received frame to the node, then to the listeners (logs, recorders)."""
+    """One received frame to the node, then to the listeners (logs, recorders), marked received."""
     node.on_frame(msg, now)
+    msg.is_rx = True
     for listener in listeners:
         listener.on_message_received(msg)
 
@@ -93,9 +104,13 @@ def deliver(
     timestamp: float | None = None,
     until: Callable[[can.Message], bool] | None = None,
     timeout: float = 0.0,
+    restamp: Callable[[can.Message, float], None] | None = None,
 ) -> int:
     """Feed every pending frame of ``bus`` to ``node``.  With ``until``, keep waiting (up to ``timeout``
-    s of wall time, blocking in ``recv``) until a frame satisfying it arrived.  Returns frames fed."""
+    s of wall time, blocking in ``recv``) until a frame satisfying it arrived.  Returns frames fed.
+
+    ``timestamp`` overwrites each frame's timestamp (simulated time); ``restamp(msg, now)`` instead
+    corrects it in place (the real-time scheduler's one time base)."""
     n = 0
     waiting = until is not None
     deadline = time.monotonic() + timeout
@@ -112,6 +127,8 @@ def deliver(
             continue
         if timestamp is not None:
             msg.timestamp = timestamp
+        elif restamp is not None:
+            restamp(msg, now)
         _feed(node, listeners, msg, now)
         n += 1
         if waiting and until is not None and until(msg):
@@ -119,7 +136,16 @@ def deliver(
 
 
 class RealtimeScheduler:
-    """Run ``node`` every ``period`` s against ``bus`` until ``stop`` is set or ``duration`` elapsed."""
+    """Run ``node`` every ``period`` s against ``bus`` until ``stop`` is set or ``duration`` elapsed.
+
+    The node sees ``now`` = seconds since :meth:`run` started (monotonic).  Frames carry epoch time, the
+    time base python-can documents for ``Message.timestamp``: sent frames ``epoch0 + now``, with
+    ``epoch0`` the wall clock when the loop started; received frames keep the interface's timestamp
+    when it is on that base (within ``EPOCH_TOLERANCE`` s) and get ``epoch0 + now`` when it is not (an
+    adapter counting from its own power-up, a peer's relative clock), so a log has one time base.
+    """
+
+    EPOCH_TOLERANCE = 5.0
 
     def __init__(
         self,
@@ -128,24 +154,39 @@ class RealtimeScheduler:
         period: float = 1e-3,
         listeners: Iterable[can.Listener] = (),
         clock: Callable[[], float] = time.monotonic,
+        wall_clock: Callable[[], float] = time.time,
     ) -> None:
         self.bus = bus
         self.node = node
         self.period = period
         self.listeners = list(listeners)
         self.clock = clock
+        self.wall_clock = wall_clock
         self.stop = threading.Event()
         self.stats = TickStats()
         self.start_time = 0.0
+        self.epoch0 = 0.0
+        self.restamped = 0
+        """Received frames whose interface timestamp was not on the epoch base (re-stamped)."""
 
     def now(self) -> float:
         return self.clock() - self.start_time
+
+    def restamp(self, msg: can.Message, now: float) -> None:
+        """Put a received frame's timestamp on the run's epoch base (see the class doc)."""
+        t = self.epoch0 + now
+        ts = msg.timestamp
+        if not (ts == ts and abs(ts - t) <= self.EPOCH_TOLERANCE):  # also NaN
+            msg.timestamp = t
+            self.restamped += 1
 
     def run(self, duration: float | None = None) -> TickStats:
         # Clock reads are kept to three per tick plus one per received frame: on a platform where a system
         # call is expensive (User-Mode Linux: ~60 us each, measured) they are a large part of the budget.
         period, clock, stats = self.period, self.clock, self.stats
         self.start_time = start = clock()
+        self.epoch0 = epoch0 = self.wall_clock()
+        restamp = self.restamp
         due = now = 0.0
         drained = True  # the last recv found the queue empty
         while not self.stop.is_set():
@@ -164,6 +205,7 @@ class RealtimeScheduler:
                 now = clock() - start
                 drained = msg is None
                 if msg is not None:
+                    restamp(msg, now)
                     _feed(self.node, self.listeners, msg, now)
                 continue
             late = now - due
@@ -176,11 +218,11 @@ class RealtimeScheduler:
                 # no recv has seen the queue empty since the last tick (an overrun left no time to wait, or a
                 # frame arrived just at the deadline): read what queued up first, so that a node which runs
                 # behind still sees all of its input -- a sensor frame queued behind another is not "late"
-                deliver(self.bus, self.node, now, self.listeners)
+                deliver(self.bus, self.node, now, self.listeners, restamp=restamp)
                 now = clock() - start
             frames = self.node.tick(now)
             stats.add(clock() - start - now)
-            send_all(self.bus, self.node, frames, now, self.listeners, stats)
+            send_all(self.bus, self.node, frames, now, self.listeners, stats, timestamp=epoch0 + now)
             due += period
             drained = False
             now = clock() - start

@@ -94,3 +94,47 @@ def test_a_failing_receive_is_reported_and_the_loop_keeps_ticking():
     sched = RealtimeScheduler(FailingBus(clock, 0), node, period=1e-3, clock=clock)  # type: ignore[arg-type]
     sched.run(duration=0.01)
     assert len(node.ticks) == 10 and len(errors) >= 9
+
+
+def test_lockstep_emulator_judges_tcu_gone_from_the_tcus_own_frames(contract):
+    """After its TCU stops, other traffic on the bus must not keep the emulator waiting each tick."""
+    import threading
+
+    from plant_emulator.cli import run_lockstep
+    from plant_emulator.scenario import load_scenario
+    from plant_emulator.service import EmulatorConfig, EmulatorCore
+    from tcu.codec import Transmitter
+
+    channel = "lockstep-gone"
+    emu_bus = can.Bus(interface="virtual", channel=channel)
+    peer = can.Bus(interface="virtual", channel=channel)
+    emu = EmulatorCore(EmulatorConfig(scenario=load_scenario("cruise", 0.06)), contract)
+    tx = Transmitter(contract, ["TCC_COMMAND", "TCU_STATUS"])
+    speed_id = contract.spec("SPEED_SENSORS").frame_id
+    done = threading.Event()
+
+    def fake_tcu() -> None:
+        """Answers the first 10 sensor frames with a command, then leaves; a third node keeps talking."""
+        answered = 0
+        peer.send(tx.frame("TCU_STATUS", {}))
+        while not done.is_set():
+            m = peer.recv(timeout=0.05)
+            if m is None or m.arbitration_id != speed_id:
+                continue
+            if answered < 10:
+                peer.send(tx.frame("TCC_COMMAND", {"TccMode": 0, "ClutchPressureCmd": 0.0}))
+                answered += 1
+            else:
+                peer.send(can.Message(arbitration_id=0x7FF, data=b"\x00", is_extended_id=False))
+
+    t = threading.Thread(target=fake_tcu, daemon=True)
+    t.start()
+    try:
+        ticks, late = run_lockstep(emu_bus, emu, contract, timeout=0.3, listeners=[], first_timeout=10.0)
+    finally:
+        done.set()
+        t.join(timeout=5)
+        emu_bus.shutdown()
+        peer.shutdown()
+    assert ticks == 60
+    assert late == 1  # waited once for the missing command, then played out the scenario without the TCU

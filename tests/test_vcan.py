@@ -197,7 +197,7 @@ def test_cansend_malformed_and_forged_frames_are_rejected_and_counted(contract):
     tcu.communicate(timeout=30)
     assert seen["diag"]["RejectedFrames"] == len(frames)
     assert seen["diag"]["ForeignCommandFrames"] == 1
-    assert int(seen["status"]["FaultFlags"]) & 32  # FOREIGN_COMMAND
+    assert seen["status"]["FaultForeignCommand"] == 1
 
 
 def test_standalone_injector_node_floods_and_forges_on_vcan0(contract):

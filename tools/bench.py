@@ -151,6 +151,11 @@ def main() -> int:
         "--trace-frames", type=int, default=0, help="also write and inspect a log of this many frames (e.g. 1000000)"
     )
     args = p.parse_args()
+    for name in ("steps", "repeats"):
+        if getattr(args, name) < 1:
+            p.exit(2, f"bench: error: --{name} must be at least 1, got {getattr(args, name)}\n")
+    if args.trace_frames < 0:
+        p.exit(2, f"bench: error: --trace-frames must be 0 (off) or more, got {args.trace_frames}\n")
     result = {
         "step_us": bench_controllers(args.steps),
         "codec_us": bench_codec(args.steps),
