@@ -72,13 +72,24 @@ class Engine:
     def firings_per_rev(self) -> float:
         return self.params.cylinders / 2.0
 
-    def torque(self, crank_angle: float, mean_torque: float) -> float:
-        """Crank torque, N·m, at ``crank_angle`` rad for the given mean (indicated minus friction)."""
+    def torque(self, crank_angle: float, mean_torque: float, misfire_every: int = 0) -> float:
+        """Crank torque, N·m, at ``crank_angle`` rad for the given mean (indicated minus friction).
+
+        ``misfire_every = N > 0``: firing events ``k`` with ``k % N == N - 1`` misfire.  Such an event
+        loses its gas pulse and the combustion part of the mean, ``max(T_mean, 0)``, and keeps the
+        inertia pulse ``A_0``: over that firing period the crank sees ``min(T_mean, 0) + A_0 cos``, so
+        the mean crank torque falls by about ``max(T_mean, 0) / N``.  Friction is part of ``T_mean``
+        here, so a misfire's own drag is not modelled (a real one costs that much more).  The
+        cycle-to-cycle draw is made for every event, misfiring or not, so the random stream does not
+        depend on ``N``.
+        """
         p = self.params
         phase = self.firings_per_rev * crank_angle
         event = math.floor(phase / (2.0 * math.pi))
         if event != self._event:
             self._event = event
             self._gain = 1.0 + p.cycle_cov * float(self._rng.standard_normal())
+        if misfire_every > 0 and event % misfire_every == misfire_every - 1:
+            return min(mean_torque, 0.0) + p.pulse_offset * self._gain * math.cos(phase)
         amplitude = (p.gas_pulse_ratio * max(mean_torque, 0.0) + p.pulse_offset) * self._gain
         return mean_torque + amplitude * math.cos(phase)

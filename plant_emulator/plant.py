@@ -19,6 +19,7 @@ import numpy as np
 from plant_emulator.disturbance import ThesisDisturbance
 from plant_emulator.engine import Engine, EngineParams
 from plant_emulator.hydraulics import HydraulicParams, Hydraulics
+from plant_emulator.inputs import NO_INPUTS, PlantInputs
 from plant_emulator.reluctor import ReluctorParams, ReluctorSensor
 from plant_emulator.torque_converter import ConverterState, TorqueConverter, steady_point
 from tcu.errors import ConfigError, TccError
@@ -236,27 +237,35 @@ class Plant:
         self._driver_integral += ki * err * dt
         return self._driver_integral + kp * err
 
-    def step(self, dt: float, pressure_command: float, engine_mean_torque: float | None = None) -> PlantTruth:
+    def step(
+        self,
+        dt: float,
+        pressure_command: float,
+        engine_mean_torque: float | None = None,
+        inputs: PlantInputs = NO_INPUTS,
+    ) -> PlantTruth:
         """Advance by ``dt`` s with the clutch pressure command (Pa) held; return the truth.
 
         ``engine_mean_torque`` (N·m) overrides the driver model when given (scenario torque profile);
-        either is the request the engine's idle governor may raise.
+        either, plus ``inputs.engine_torque_delta``, is the request the engine's idle governor may
+        raise.  ``inputs`` are the physical disturbances of this step (:mod:`plant_emulator.events`).
         """
-        pressure = self.hydraulics.step(pressure_command, dt)
+        pressure = self.hydraulics.step(pressure_command, dt) * inputs.hydraulic_gain
         request = self.driver_torque(dt) if engine_mean_torque is None else engine_mean_torque
-        mean = self.engine.governed(request, self.state.omega_p)
+        mean = self.engine.governed(request + inputs.engine_torque_delta, self.state.omega_p)
         self.engine_mean = mean
         d = self.disturbance.step(dt)
         tc = self.converter
+        tc.inputs = inputs
         n = tc.substeps(pressure, dt)
         h = dt / n
         st = self.state
         road = self.config.model.driveline.road_load_torque
-        grade = self.grade
+        grade = self.grade + inputs.grade_delta
         k_s, c_s = self.k_shaft, self.c_shaft
         inv_jv = 1.0 / self.j_vehicle
-        t_dp = self.j_pump * d[0]
-        t_dt = self.j_turbine * d[1] + self.j_vehicle * d[1]
+        t_dp = self.j_pump * d[0] - inputs.pump_load
+        t_dt = self.j_turbine * d[1] + self.j_vehicle * d[1] + inputs.output_torque
         t_ds = self.config.model.converter.i_stator * d[2]
         deriv = tc.derivatives
 
@@ -269,7 +278,12 @@ class Plant:
             dwv = (shaft - road(wv, grade) - t_dt) * inv_jv
             return (dwp, dwt, dws, dq, wt - wv, dwv)
 
-        torque = self.engine.torque
+        misfire = inputs.misfire_every
+        engine = self.engine
+
+        def torque(angle: float, mean: float) -> float:
+            return engine.torque(angle, mean, misfire) if misfire else engine.torque(angle, mean)
+
         t_engine = 0.0
         x = (st.omega_p, st.omega_t, st.omega_s, st.q, self.twist, self.omega_v)
         for _ in range(n):

@@ -20,11 +20,12 @@ from __future__ import annotations
 import itertools
 import json
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from plant_emulator.events import Event, events_from_json
 from tcu.errors import ScenarioError
 
 
@@ -77,6 +78,8 @@ class Scenario:
     initial_pump_rpm: float = 1500.0
     initial_slip_rpm: float = 300.0
     faults: tuple[dict[str, Any], ...] = field(default_factory=tuple)
+    disturbances: tuple[Event, ...] = field(default_factory=tuple)
+    """Physical disturbances (:mod:`plant_emulator.events`)."""
 
     @classmethod
     def from_dict(cls, raw: Any, source: str = "scenario") -> Scenario:
@@ -91,6 +94,7 @@ class Scenario:
             "initial_pump_rpm",
             "initial_slip_rpm",
             "faults",
+            "disturbances",
             "description",
         }
         unknown = set(raw) - known
@@ -125,11 +129,12 @@ class Scenario:
             slip_control=Profile.parse(raw["slip_control"], f"{source}: slip_control"),
             engine_torque=None if torque is None else Profile.parse(torque, f"{source}: engine_torque"),
             faults=tuple(faults),
+            disturbances=events_from_json(raw.get("disturbances"), source),
             **vals,
         )
 
 
-BUILTIN = ("thesis", "cruise", "step", "tipout")
+BUILTIN = ("thesis", "cruise", "step", "tipout", "hold")
 
 
 def load_scenario(name_or_path: str, duration: float | None = None) -> Scenario:
@@ -154,14 +159,5 @@ def load_scenario(name_or_path: str, duration: float | None = None) -> Scenario:
     if duration is not None:
         if not (math.isfinite(duration) and duration > 0):
             raise ScenarioError(f"duration must be a positive number of seconds, got {duration}")
-        sc = Scenario(
-            sc.name,
-            duration,
-            sc.slip_target,
-            sc.slip_control,
-            sc.engine_torque,
-            sc.initial_pump_rpm,
-            sc.initial_slip_rpm,
-            sc.faults,
-        )
+        sc = replace(sc, duration=duration)
     return sc

@@ -18,13 +18,17 @@ from typing import Any
 
 import can
 
+from plant_emulator.events import ECM_LAG, Disturbances, Event
 from plant_emulator.faults import Injector, SensorFaults, split_specs
+from plant_emulator.kfactor import KFactorConfig, KFactorPlant
 from plant_emulator.plant import Plant, PlantConfig, perturbed
 from plant_emulator.scenario import Scenario, load_scenario
 from tcu.codec import Classification, Contract, Receiver, Transmitter
 from tcu.errors import ConfigError
 from tcu.params import NominalModel
 from tcu.units import PA_PER_KPA, RPM_PER_RAD_S, rpm_to_rad_s
+
+PLANTS = ("nominal", "kfactor")
 
 
 @dataclass(frozen=True)
@@ -41,6 +45,13 @@ class EmulatorConfig:
     nominal: NominalModel = field(default_factory=NominalModel)
     faults: tuple[dict[str, Any], ...] = ()
     """Fault specs applied in addition to the scenario's (e.g. a named fault set's)."""
+    disturbances: tuple[Event, ...] = ()
+    """Physical disturbances applied in addition to the scenario's (``--disturbance``)."""
+    ecm_lag: float = ECM_LAG
+    """s, lag of the ECM's torque model behind the engine's actual mean torque (ENGINE_TORQUE)."""
+    plant: str = "nominal"
+    """``nominal``: the thesis' converter (2.6)-(2.9) from the (perturbed) nominal parameters;
+    ``kfactor``: a quasi-static K-factor driveline the TCU's model did not come from."""
 
     def __post_init__(self) -> None:
         for name in ("level_pct", "mismatch_pct", "torque_signal_error_pct", "command_timeout", "tick"):
@@ -53,6 +64,26 @@ class EmulatorConfig:
             raise ConfigError("emulator: torque signal error must be within (-100, 100) %")
         if not isinstance(self.seed, int) or self.seed < 0:
             raise ConfigError(f"emulator: seed must be a non-negative integer, got {self.seed!r}")
+        if self.plant not in PLANTS:
+            raise ConfigError(f"emulator: unknown plant {self.plant!r}; choose one of {', '.join(PLANTS)}")
+        if self.plant == "kfactor" and (self.level_pct > 0 or self.mismatch_pct > 0):
+            raise ConfigError(
+                "emulator: the kfactor plant takes physical disturbances (--disturbance) only; the thesis "
+                "level and --mismatch perturb the thesis' converter model"
+            )
+
+    def make_plant(self) -> Plant | KFactorPlant:
+        """The emulated driveline this configuration describes."""
+        if self.plant == "kfactor":
+            sc = self.scenario
+            cfg = KFactorConfig(
+                initial_pump_rpm=sc.initial_pump_rpm,
+                initial_slip_rpm=sc.initial_slip_rpm,
+                seed=self.seed,
+                tick=self.tick,
+            )
+            return KFactorPlant(cfg, nominal=self.nominal)
+        return Plant(self.plant_config(), nominal=self.nominal)
 
     def plant_config(self) -> PlantConfig:
         sc = self.scenario
@@ -80,7 +111,7 @@ class EmulatorCore:
     def __init__(self, config: EmulatorConfig, contract: Contract) -> None:
         self.config = config
         self.contract = contract
-        self.plant = Plant(config.plant_config(), nominal=config.nominal)
+        self.plant = config.make_plant()
         self.rx = Receiver(contract, "ECM")
         self.tx = Transmitter(contract, ("SPEED_SENSORS", "ENGINE_TORQUE"))
         self.tester_tx = Transmitter(contract, ("TESTER_REQUEST",))
@@ -89,12 +120,15 @@ class EmulatorCore:
         spec = contract.spec
         self._torque_every = max(1, round(spec("ENGINE_TORQUE").cycle_time / config.tick))
         self._tester_every = max(1, round(spec("TESTER_REQUEST").cycle_time / config.tick))
+        self.events = (*config.scenario.disturbances, *config.disturbances)
+        self.disturbances = Disturbances(self.events, config.ecm_lag, config.torque_signal_error_pct)
         self.fault_specs = (*config.scenario.faults, *config.faults)
         self._sensor_specs, self._frame_specs = split_specs(self.fault_specs)
         self.reset()
 
     def reset(self) -> None:
         self.plant.reset()
+        self.disturbances.reset()
         self.rx.reset()
         self.k = 0
         self.last_time: float | None = None
@@ -153,13 +187,17 @@ class EmulatorCore:
         pressure = self._hydraulic_command(now)
         torque_override = sc.engine_torque(now) if sc.engine_torque is not None else None
         self.sensor_faults.apply(now)
-        truth = self.plant.step(dt, pressure, torque_override)
+        truth = self.plant.step(dt, pressure, torque_override, self.disturbances.inputs(now))
         t_sim = truth.time
         frames: list[can.Message] = []
         k = self.k
+        broadcast, valid = self.disturbances.torque_report(t_sim, truth.engine_mean_torque)
         if k % self._torque_every == 0:
-            broadcast = truth.engine_mean_torque * (1.0 + cfg.torque_signal_error_pct / 100.0)
-            frames.append(self.tx.frame("ENGINE_TORQUE", {"EngineTorqueValid": 1.0, "EngineTorque": broadcast}, now))
+            frames.append(
+                self.tx.frame(
+                    "ENGINE_TORQUE", {"EngineTorqueValid": 1.0 if valid else 0.0, "EngineTorque": broadcast}, now
+                )
+            )
         if cfg.play_tester:
             request = (1.0 if sc.slip_control(t_sim) > 0.5 else 0.0, sc.slip_target(t_sim))
             last = self._last_request

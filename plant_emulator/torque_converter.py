@@ -47,8 +47,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from plant_emulator.inputs import NO_INPUTS, PlantInputs
 from tcu.converter import FluidModel, SteadyPoint, steady_point
 from tcu.params import ClutchParams, TorqueConverterParams
+from tcu.units import RPM_PER_RAD_S
 
 __all__ = ["ConverterOutputs", "ConverterState", "SteadyPoint", "TorqueConverter", "steady_point"]
 
@@ -112,15 +114,24 @@ class TorqueConverter:
         self.fluid_torques = FluidModel(converter).fluid_torques
         self._rho_s_stator = rho * tc.s_stator
         self.last = ConverterOutputs(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, True)
+        self.inputs: PlantInputs = NO_INPUTS
+        """Physical disturbances acting on the clutch this step (friction, kiss point)."""
 
     # -- physics -----------------------------------------------------------------------------------
     def clutch_torque(self, pressure: float, slip: float) -> float:
         """(2.5) ``mu n r (A p - F_s)^+ tanh(slip / alpha)``, N·m; ``pressure`` in Pa, slip in rad/s."""
         c = self.clutch
-        force = c.piston_area * pressure - c.spring_force
+        inp = self.inputs
+        if inp is NO_INPUTS:
+            force = c.piston_area * pressure - c.spring_force
+            if force <= 0.0:
+                return 0.0
+            return c.torque_per_newton * force * math.tanh(slip / c.alpha)
+        force = c.piston_area * (pressure - inp.kiss_offset) - c.spring_force
         if force <= 0.0:
             return 0.0
-        return c.torque_per_newton * force * math.tanh(slip / c.alpha)
+        mu = inp.friction_factor(slip * RPM_PER_RAD_S)
+        return c.torque_per_newton * mu * force * math.tanh(slip / c.alpha)
 
     def derivatives(
         self,
@@ -188,6 +199,7 @@ class TorqueConverter:
         """Number of RK4 substeps for ``dt`` so that ``h <= max_substep`` and ``h k_clutch <= 1.5``."""
         c = self.clutch
         force = max(c.piston_area * pressure - c.spring_force, 0.0)
-        stiffness = c.torque_per_newton * force / c.alpha * (1.0 / self.j_pump + 1.0 / self.j_turbine)
+        mu = 1.0 if self.inputs is NO_INPUTS else max(1.0, self.inputs.friction_factor(0.0) * 1.5)
+        stiffness = mu * c.torque_per_newton * force / c.alpha * (1.0 / self.j_pump + 1.0 / self.j_turbine)
         h = self.max_substep if stiffness <= 0.0 else min(self.max_substep, 1.5 / stiffness)
         return max(1, math.ceil(dt / h - 1e-9))

@@ -154,3 +154,75 @@ def slip_metrics(data: dict[str, np.ndarray]) -> dict[str, Any]:
     for row in zip(*cols, strict=True):
         acc.add(*row)
     return acc.result()
+
+
+RECOVERY_BAND_RPM = 5.0
+EVENT_WINDOW_S = 2.5
+STEADY_AFTER_S = 2.0
+
+EVENT_METRICS = (
+    "peak_dev_rpm",
+    "peak_dev_lp_rpm",
+    "recovery_s",
+    "lockup_events",
+    "lockup_time_s",
+    "iae_lp_rpm_s",
+)
+"""Per-event metrics: the largest |slip - target| raw and through the 5 Hz low-pass, the time from the
+onset until the low-passed error is back within +-5 RPM for good (within the window), entries into
+slip < 5 RPM and the time there, and the integral of the low-passed |error|, RPM s."""
+
+
+def event_metrics(
+    data: dict[str, np.ndarray], onsets: list[float], window: float = EVENT_WINDOW_S
+) -> list[dict[str, float]]:
+    """Per-event metrics (:data:`EVENT_METRICS`) for events starting at ``onsets`` (s).  Each window
+    runs ``window`` s or to the next onset; the low-pass starts at engagement like the metric set's."""
+    t = data["t"]
+    err = data["pump_rpm"] - data["turbine_rpm"] - data["target_rpm"]
+    slip = data["pump_rpm"] - data["turbine_rpm"]
+    engaged = np.flatnonzero(data["mode"] == SLIP_MODE)
+    start = int(engaged[0]) if len(engaged) else 0
+    lp = np.full_like(err, np.nan)
+    lp[start:] = lowpass(err[start:], t[start:])
+    out = []
+    order = sorted(onsets)
+    for i, t0 in enumerate(order):
+        t1 = min(t0 + window, order[i + 1] if i + 1 < len(order) else math.inf, float(t[-1]) if len(t) else t0)
+        w = (t >= t0) & (t <= t1) & (np.arange(len(t)) >= start)
+        if not w.any():
+            out.append(dict.fromkeys(EVENT_METRICS, math.nan) | {"onset_s": t0})
+            continue
+        tw, ew, lw, sw = t[w], err[w], lp[w], slip[w]
+        outside = np.flatnonzero(np.abs(lw) > RECOVERY_BAND_RPM)
+        low = sw < LOCKUP_RPM
+        entries = int(low[0]) + int(np.sum(low[1:] & ~low[:-1]))
+        dt = np.diff(tw, prepend=tw[0])
+        out.append(
+            {
+                "onset_s": t0,
+                "peak_dev_rpm": float(np.max(np.abs(ew))),
+                "peak_dev_lp_rpm": float(np.max(np.abs(lw))),
+                "recovery_s": float(tw[outside[-1]] - t0) if len(outside) else 0.0,
+                "lockup_events": entries,
+                "lockup_time_s": float(np.sum(dt[low])),
+                "iae_lp_rpm_s": float(np.sum(np.abs(lw) * dt)),
+            }
+        )
+    return out
+
+
+def steady_metrics(data: dict[str, np.ndarray], until: float = math.inf) -> dict[str, float]:
+    """Steady hold: mean and RMS of the low-passed error from 2 s after entering SLIP to ``until``."""
+    t = data["t"]
+    engaged = np.flatnonzero(data["mode"] == SLIP_MODE)
+    if not len(engaged):
+        return {"steady_mean_rpm": math.nan, "steady_rms_lp_rpm": math.nan}
+    start = int(engaged[0])
+    err = data["pump_rpm"] - data["turbine_rpm"] - data["target_rpm"]
+    lp = lowpass(err[start:], t[start:])
+    ts = t[start:]
+    w = (ts >= ts[0] + STEADY_AFTER_S) & (ts < until)
+    if not w.any():
+        return {"steady_mean_rpm": math.nan, "steady_rms_lp_rpm": math.nan}
+    return {"steady_mean_rpm": float(np.mean(lp[w])), "steady_rms_lp_rpm": float(np.sqrt(np.mean(lp[w] ** 2)))}

@@ -18,14 +18,16 @@ from typing import Any
 
 import can
 
+from plant_emulator.events import parse_event
 from plant_emulator.faults import fault_set
 from plant_emulator.plant import PlantDivergedError
 from plant_emulator.scenario import load_scenario
 from plant_emulator.service import EmulatorConfig, EmulatorCore
-from tcc_tools.metrics import slip_metrics
+from tcc_tools.metrics import EVENT_METRICS, event_metrics, slip_metrics, steady_metrics
 from tcc_tools.recorder import Recorder
 from tcu.bus import open_logger
 from tcu.codec import Contract
+from tcu.controllers.adaptation import Calibration
 from tcu.controllers.design import Cancellation
 from tcu.controllers.slip import ControllerConfig
 from tcu.errors import ConfigError
@@ -48,6 +50,12 @@ class RunSpec:
     torque_signal_error_pct: float = 0.0
     cancellation: str = "steady"
     faults: str | None = None
+    disturbances: tuple[str, ...] = ()
+    """Physical disturbances, each ``NAME[:key=value,...]`` (:mod:`plant_emulator.events`)."""
+    plant: str = "nominal"
+    """The emulated driveline: ``nominal`` or ``kfactor``."""
+    calibration: Calibration | None = None
+    """The TCU's stored clutch calibration to start from (None: nominal)."""
 
     def __post_init__(self) -> None:
         for name in ("level_pct", "mismatch_pct", "torque_signal_error_pct"):
@@ -77,7 +85,14 @@ def build_nodes(spec: RunSpec, contract: Contract) -> tuple[TcuCore, EmulatorCor
     scenario = load_scenario(spec.scenario, spec.duration)
     faults = fault_set(spec.faults).specs if spec.faults is not None else ()
     cancellation: Cancellation = "pinv" if spec.cancellation == "pinv" else "steady"
-    tcu = TcuCore(TcuConfig(controller=spec.controller, control=ControllerConfig(cancellation=cancellation)), contract)
+    tcu = TcuCore(
+        TcuConfig(
+            controller=spec.controller,
+            control=ControllerConfig(cancellation=cancellation),
+            calibration=spec.calibration,
+        ),
+        contract,
+    )
     emu = EmulatorCore(
         EmulatorConfig(
             scenario=scenario,
@@ -86,6 +101,8 @@ def build_nodes(spec: RunSpec, contract: Contract) -> tuple[TcuCore, EmulatorCor
             mismatch_pct=spec.mismatch_pct,
             torque_signal_error_pct=spec.torque_signal_error_pct,
             faults=faults,
+            disturbances=tuple(parse_event(d) for d in spec.disturbances),
+            plant=spec.plant,
         ),
         contract,
     )
@@ -105,7 +122,7 @@ def run_closed_loop(
     buses = [can.Bus(interface="virtual", channel=channel, preserve_timestamps=True) for _ in range(2)]
     tcu_bus, emu_bus = buses
     recorder = Recorder(contract)
-    writer = open_logger(trace) if trace is not None else None
+    writer = open_logger(trace, simulated=True) if trace is not None else None
     # every frame that reaches the bus passes through send_all's listeners: record it there (a third
     # virtual-bus participant would only add one deep copy per frame)
     listeners: list[can.Listener] = [_Feed(recorder)] + ([writer] if writer is not None else [])
@@ -149,6 +166,17 @@ def run_closed_loop(
         "torque_signal_error_pct": spec.torque_signal_error_pct,
     }
     metrics.update(slip_metrics(data))
+    # events that start before the TCU reaches SLIP (a plant condition from t = 0) are conditions, not events
+    engaged = metrics["engaged_at_s"]
+    onsets = sorted({e.onset for e in emu.events if math.isfinite(engaged) and e.onset > engaged})
+    metrics.update(steady_metrics(data, min(onsets, default=math.inf)))
+    if emu.events:
+        metrics["plant"] = spec.plant
+        metrics["disturbances"] = [e.label() for e in emu.events]
+        per_event = event_metrics(data, onsets)
+        metrics["events"] = per_event
+        for name in EVENT_METRICS:  # the last event's, flat, for tables (a study lists the condition first)
+            metrics[f"event_{name}"] = per_event[-1][name] if per_event else math.nan
     metrics["tick_us_median"] = stats.median_us()
     metrics["tick_us_p99"] = stats.p99_us()
     metrics["realtime_factor"] = (n_ticks * period) / wall if wall > 0 else math.nan

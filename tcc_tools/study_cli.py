@@ -1,7 +1,9 @@
 """``tcc-study`` -- closed-loop runs and controller studies.
 
-    tcc-study run --controller NAME --level PCT [--seed N] [--duration S] [--trace FILE] [--plot PNG] [--json]
-    tcc-study sweep [--controllers ...] [--levels ...] [--seeds N] [--plants thesis,nonlinear] --out DIR
+    tcc-study run --controller NAME [--disturbance NAME[:k=v,...]]... [--plant nominal|kfactor] [--json]
+    tcc-study sweep [--controllers ...] [--disturbances ...] [--conditions ...] [--seeds N] --out DIR
+    tcc-study levels [--levels ...] [--plants thesis,nonlinear] --out DIR   (the thesis' abstract level)
+    tcc-study disturbances --list
     tcc-study faults --list
 
 ``run`` is the TCU and the plant emulator on python-can's virtual bus in lockstep (the same service
@@ -17,7 +19,7 @@ import sys
 from collections.abc import Sequence
 from typing import Any
 
-from tcc_tools.metrics import PHASE_METRICS
+from tcc_tools.metrics import EVENT_METRICS, PHASE_METRICS
 from tcu.controllers.slip import CONTROLLERS
 from tcu.errors import ConfigError, TccError
 
@@ -30,9 +32,32 @@ def _fmt(v: Any) -> str:
     return str(v)
 
 
+def _check_output(path: str | None, what: str, suffixes: tuple[str, ...] | None = None) -> None:
+    """Refuse an output path before the run: a missing folder or an unknown extension."""
+    if path is None:
+        return
+    from pathlib import Path
+
+    p = Path(path)
+    if not p.parent.is_dir():
+        raise ConfigError(f"{what} {path}: folder {p.parent} does not exist")
+    if suffixes is not None and p.suffix.lower() not in suffixes:
+        raise ConfigError(f"{what} {path}: unknown extension; use one of {', '.join(suffixes)}")
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from tcc_tools.runner import RunSpec, run_closed_loop
+    from tcu.controllers.adaptation import Calibration
+    from tcu.controllers.slip import make_slip_controller
 
+    _check_output(args.plot, "--plot", (".png", ".pdf", ".svg"))
+    _check_output(args.trace, "--trace")
+    _check_output(args.calibration, "--calibration")
+    calibration = None
+    if args.calibration:
+        stage = make_slip_controller(args.controller).stage
+        nominal = Calibration(stage.nominal_gain, stage.nominal_stroke)
+        calibration = Calibration.load(args.calibration, nominal, (0.5, 1.6))
     spec = RunSpec(
         controller=args.controller,
         level_pct=args.level,
@@ -43,9 +68,21 @@ def cmd_run(args: argparse.Namespace) -> int:
         torque_signal_error_pct=args.torque_signal_error,
         cancellation=args.cancellation,
         faults=args.faults,
+        disturbances=tuple(args.disturbance or ()),
+        plant=args.plant,
+        calibration=calibration,
     )
-    result = run_closed_loop(spec, trace=args.trace)
+    result = run_closed_loop(spec, trace=args.trace, keep_nodes=True)
     m = result.metrics
+    if result.tcu is not None:
+        cal = result.tcu.calibration
+        m["clutch_calibration"] = {
+            "torque_per_pa": cal.torque_per_pa,
+            "kiss_kpa": cal.kiss_pa / 1e3,
+            "updates": cal.updates,
+        }
+        if args.calibration:
+            cal.save(args.calibration)
     if args.plot:
         from tcc_tools.plots import plot_run
 
@@ -59,6 +96,19 @@ def cmd_run(args: argparse.Namespace) -> int:
         )
         for k in METRIC_ORDER:
             print(f"  {k:<20} {_fmt(m[k])}")
+        for k in ("steady_mean_rpm", "steady_rms_lp_rpm"):
+            print(f"  {k:<20} {_fmt(m[k])}")
+        for i, ev in enumerate(m.get("events", [])):
+            print(f"  event {i} at {ev['onset_s']:g} s: " + ", ".join(f"{k} {_fmt(ev[k])}" for k in EVENT_METRICS))
+        if m.get("disturbances"):
+            print(f"  disturbances         {', '.join(m['disturbances'])}")
+        learned = m.get("clutch_calibration")
+        if learned:
+            print(
+                f"  clutch calibration   {learned['torque_per_pa'] * 1e4:.3f}e-4 N·m/Pa, kiss "
+                f"{learned['kiss_kpa']:.1f} kPa ({learned['updates']} updates)"
+                + (f" -> {args.calibration}" if args.calibration else "")
+            )
         if m.get("rejected_frames"):
             print(f"  rejected frames      {m['rejected_frames']}")
         if args.trace:
@@ -78,7 +128,39 @@ def _csv_floats(text: str, what: str) -> list[float]:
     return vals
 
 
+def _names(text: str) -> tuple[str, ...]:
+    return tuple(x.strip() for x in text.split(",") if x.strip())
+
+
 def cmd_sweep(args: argparse.Namespace) -> int:
+    from tcc_tools.physical_study import StudySpec, run_study
+
+    controllers = _names(args.controllers)
+    bad = [c for c in controllers if c not in CONTROLLERS]
+    if bad or not controllers:
+        raise ConfigError(f"--controllers: unknown {bad}; choose from {', '.join(CONTROLLERS)}")
+    spec = StudySpec(
+        controllers=controllers,
+        disturbances=_names(args.disturbances),
+        conditions=_names(args.conditions),
+        seeds=args.seeds,
+        duration=args.duration or 7.0,
+    )
+    command = "tcc-study sweep " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["sweep"] else None
+    rows = run_study(spec, args.out, workers=args.workers, progress=not args.no_progress, command=command)
+    print(f"tcc-study: {len(rows)} runs -> {args.out}/results.csv, table.md, event_*.png")
+    return 0
+
+
+def cmd_disturbances(args: argparse.Namespace) -> int:
+    from plant_emulator.events import catalogue_lines
+
+    for line in catalogue_lines():
+        print(line)
+    return 0
+
+
+def cmd_levels(args: argparse.Namespace) -> int:
     from tcc_tools.sweep import SweepSpec, run_sweep
 
     controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
@@ -99,7 +181,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         torque_signal_errors=tuple(_csv_floats(args.torque_signal_errors, "--torque-signal-errors")),
         duration=args.duration,
     )
-    command = "tcc-study sweep " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["sweep"] else None
+    if args.workers < 0:
+        raise ConfigError("--workers must be >= 0 (0: one per core)")
+    command = "tcc-study levels " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["levels"] else None
     rows = run_sweep(
         spec, args.out, workers=args.workers, scheduler=args.scheduler, progress=not args.no_progress, command=command
     )
@@ -131,14 +215,19 @@ def cmd_faults(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from tcu.cli import add_version_option
+
     p = argparse.ArgumentParser(prog="tcc-study", description=__doc__.split("\n\n")[0])
+    add_version_option(p)
     sub = p.add_subparsers(dest="command", required=True)
     r = sub.add_parser("run", help="one closed-loop run on the virtual bus, lockstep")
     r.add_argument("--controller", choices=CONTROLLERS, default="idobc", help="default: idobc")
     r.add_argument("--level", type=float, default=0.0, metavar="PCT", help="thesis disturbance, %% of state RPM")
     r.add_argument("--seed", type=int, default=0, help="seeds the disturbance, sensor noise and mismatch")
     r.add_argument("--duration", type=float, help="seconds (default: the scenario's)")
-    r.add_argument("--scenario", default="thesis", help="a built-in name (thesis, cruise, step) or a JSON file")
+    r.add_argument(
+        "--scenario", default="thesis", help="a built-in name (thesis, cruise, step, tipout, hold) or a JSON file"
+    )
     r.add_argument(
         "--mismatch", type=float, default=0.0, metavar="PCT", help="scale each plant parameter by 1 + U(-PCT, PCT)/100"
     )
@@ -152,11 +241,38 @@ def build_parser() -> argparse.ArgumentParser:
         help="disturbance cancellation gain: slip-steady-state (default) or the thesis' B+",
     )
     r.add_argument("--faults", metavar="NAME", help="a built-in fault set (tcc-study faults --list)")
+    r.add_argument(
+        "--disturbance",
+        action="append",
+        metavar="NAME[:k=v,...]",
+        help="a physical disturbance, repeatable (tcc-study disturbances --list), e.g. tipin:delta=40",
+    )
+    r.add_argument(
+        "--plant", choices=("nominal", "kfactor"), default="nominal", help="emulated driveline (default: nominal)"
+    )
+    r.add_argument(
+        "--calibration", metavar="FILE", help="clutch calibration JSON: read at start if present, written at the end"
+    )
     r.add_argument("--trace", metavar="FILE", help="write every frame (.log = candump -L, .asc, .blf, ...)")
     r.add_argument("--plot", metavar="PNG", help="write a figure of the run")
     r.add_argument("--json", action="store_true", help="print the metric set as one JSON object")
     r.set_defaults(func=cmd_run)
-    s = sub.add_parser("sweep", help="controllers x levels x seeds x plants")
+    from tcc_tools.physical_study import CONDITIONS, STUDY_SET
+
+    ps = sub.add_parser("sweep", help="controllers x physical disturbances x plants x seeds")
+    ps.add_argument("--controllers", default=",".join(CONTROLLERS), help="comma list")
+    ps.add_argument("--disturbances", default=",".join(STUDY_SET), help=f"comma list of {', '.join(STUDY_SET)}")
+    ps.add_argument("--conditions", default=",".join(CONDITIONS), help=f"comma list of {', '.join(CONDITIONS)}")
+    ps.add_argument("--seeds", type=int, default=5, metavar="N", help="seeds 0..N-1 per cell (default 5)")
+    ps.add_argument("--duration", type=float, help="seconds per run (default 7)")
+    ps.add_argument("--workers", type=int, default=0, help="local processes (default: one per core)")
+    ps.add_argument("--no-progress", action="store_true", help="no progress bar")
+    ps.add_argument("--out", required=True, metavar="DIR", help="results.csv, table.md, figures")
+    ps.set_defaults(func=cmd_sweep)
+    d = sub.add_parser("disturbances", help="list the physical disturbances with units and ranges")
+    d.add_argument("--list", action="store_true", help="the default; kept for the documented spelling")
+    d.set_defaults(func=cmd_disturbances)
+    s = sub.add_parser("levels", help="the thesis' abstract level: controllers x levels x seeds x plants")
     s.add_argument("--controllers", default=",".join(("dopc", "ddobc", "idobc", "pi")), help="comma list")
     s.add_argument("--levels", default="0,10,25,50,100", metavar="PCTS", help="disturbance levels, comma list")
     s.add_argument("--seeds", type=int, default=3, metavar="N", help="seeds 0..N-1 per cell (default 3)")
@@ -172,7 +288,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--scheduler", metavar="ADDRESS", help="run on a Dask distributed scheduler")
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
     s.add_argument("--out", required=True, metavar="DIR", help="results.csv, summary, figures")
-    s.set_defaults(func=cmd_sweep)
+    s.set_defaults(func=cmd_levels)
     from tcu.cli import add_bus_options
 
     inj = sub.add_parser("inject", help="standalone injector node on a live bus (additive fault sets)")

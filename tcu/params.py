@@ -170,12 +170,26 @@ class DrivelineParams(_Validated):
 
 
 @dataclass(frozen=True)
+class ActuatorParams(_Validated):
+    """The TCU's nominal model of its own apply circuit: command -> dead time -> first-order lag.
+
+    A TCU supplier characterises its variable-force solenoid and apply chamber on the bench; these are
+    such calibration values (order of 20 ms lag and a few ms dead time, see
+    :mod:`plant_emulator.hydraulics`).  The thesis' designs assume the clutch torque acts at once; the
+    TCU uses this model to predict the torque actually applied and to lead its feed-forward."""
+
+    time_constant: float = _param(0.020, "s", "VFS + apply chamber lag, bench calibration")
+    delay: float = _param(0.005, "s", "solenoid + spool dead time, bench calibration", positive=False)
+
+
+@dataclass(frozen=True)
 class NominalModel(_Validated):
-    """What a TCU knows of its driveline: converter, clutch and the inertias on both shafts."""
+    """What a TCU knows of its driveline: converter, clutch, the inertias on both shafts, its actuator."""
 
     converter: TorqueConverterParams = field(default_factory=TorqueConverterParams)
     clutch: ClutchParams = field(default_factory=ClutchParams)
     driveline: DrivelineParams = field(default_factory=DrivelineParams)
+    actuator: ActuatorParams = field(default_factory=ActuatorParams)
 
     @property
     def pump_side_inertia(self) -> float:

@@ -46,6 +46,7 @@ from dataclasses import dataclass, field
 import can
 
 from tcu.codec import Classification, Contract, Receiver, Transmitter, ValidityPolicy
+from tcu.controllers.adaptation import Calibration
 from tcu.controllers.estimators import FirstOrderFilter
 from tcu.controllers.slip import CONTROLLERS, ControllerConfig, SlipController, make_slip_controller
 from tcu.errors import ConfigError
@@ -107,9 +108,15 @@ class TcuConfig:
     stale_after: float = 0.04
     """A speed value unchanged this long (s) above ``stale_min_rpm`` is implausible (frozen)."""
     stale_min_rpm: float = 300.0
+    learn_after: float = 1.0
+    """The clutch adaptation learns from this long (s) after entering SLIP, in a held slip only."""
+    learn_band_rpm: float = 30.0
+    """... while the measured slip is within this of the target (RPM: the firing ripple is ~+-15)."""
     nominal: NominalModel = field(default_factory=NominalModel)
     control: ControllerConfig = field(default_factory=ControllerConfig)
     policy: ValidityPolicy = field(default_factory=ValidityPolicy)
+    calibration: Calibration | None = None
+    """The stored clutch calibration to start from (``--calibration FILE``); None: the nominal clutch."""
 
     def __post_init__(self) -> None:
         if self.controller not in CONTROLLERS:
@@ -130,6 +137,8 @@ class TcuConfig:
             "dropout_rpm",
             "stale_after",
             "stale_min_rpm",
+            "learn_after",
+            "learn_band_rpm",
         ):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
@@ -163,7 +172,9 @@ class TcuCore:
         self.contract = contract
         self.rx = Receiver(contract, "TCU", config.policy)
         self.tx = Transmitter(contract, ("TCC_COMMAND", "TCU_STATUS", "TCU_DIAG"))
-        self.controller: SlipController = make_slip_controller(config.controller, config.nominal, config.control)
+        self.controller: SlipController = make_slip_controller(
+            config.controller, config.nominal, config.control, config.calibration
+        )
         self._speed = self.rx.state("SPEED_SENSORS")
         self._torque = self.rx.state("ENGINE_TORQUE")
         self._tester = self.rx.state("TESTER_REQUEST")
@@ -199,6 +210,7 @@ class TcuCore:
         self._slip_rate_filter = FirstOrderFilter(self.ENTRY_FILTER_POLE)
         self._entry_filters_primed = False
         self._entry_target: float | None = None
+        self._slip_since = math.inf
 
     # -- receive ---------------------------------------------------------------------------------------
     def on_frame(self, msg: can.Message, now: float) -> Classification:
@@ -393,10 +405,18 @@ class TcuCore:
             predicted = self._predicted_entry_slip(slip, dt)
             if predicted < target + cfg.entry_margin or stage.pressure >= cfg.entry_pressure_max - 1.0:
                 self.state = TccState.SLIP
+                self._slip_since = now
                 self._entry_target = slip
                 self.controller.reset(self.omega_p, self.omega_t, stage.pressure, engine_torque)
         else:  # SLIP
-            rec = self.controller.step(self.omega_p, self.omega_t, self._reference(target, dt), engine_torque, dt)
+            reference = self._reference(target, dt)
+            learn = (
+                now - self._slip_since >= cfg.learn_after
+                and self._entry_target is None
+                and not faults & ~Fault.ENGINE_TORQUE_INVALID
+                and abs(slip - target) * RPM_PER_RAD_S < cfg.learn_band_rpm
+            )
+            rec = self.controller.step(self.omega_p, self.omega_t, reference, engine_torque, dt, learn)
             faults |= rec.faults
             if rec.faults & Fault.CONTROLLER_NONFINITE:
                 self._enter_failsafe(Fault.CONTROLLER_NONFINITE)
@@ -438,19 +458,30 @@ class TcuCore:
         return frames
 
     def status_frame(self, now: float, slip: float | None = None) -> can.Message:
+        from tcu.faults import fault_signals  # one 1-bit signal per flag (the DBC's FaultXxx)
+
         slip = self.omega_p - self.omega_t if slip is None else slip
         return self.tx.frame(
             "TCU_STATUS",
             {
                 "TccState": float(self.state),
                 "ActiveController": float(self.controller.code),
-                "FaultFlags": float(int(self.faults) & 0xFF),
+                **fault_signals(self.faults),
                 "SlipTarget": self.slip_target * RPM_PER_RAD_S,
                 "MeasuredSlip": slip * RPM_PER_RAD_S,
                 "EstDisturbance": self.controller.record.disturbance if self.state == TccState.SLIP else 0.0,
             },
             now,
         )
+
+    @property
+    def calibration(self) -> Calibration:
+        """The clutch calibration in use (learned or stored), to save across runs."""
+        ad = self.controller.adaptation
+        if ad is not None:
+            return ad.calibration
+        st = self.controller.stage
+        return Calibration(st.torque_per_pa, st.p_stroke)
 
     def shutdown_frames(self, now: float) -> list[can.Message]:
         """Frames for an orderly stop: pressure 0 in OPEN mode and a final status frame."""

@@ -7,6 +7,10 @@ applied over the last step (after the output stage) and ``saturated`` whether it
 observers integrate the applied input and the estimators freeze while saturated (anti-windup).
 ``dt`` is the real time since the last step; integration is split into substeps of at most 1 ms.
 
+Measured exogenous input.  ``w`` (keyword, N·m) is the engine torque the ECM broadcasts: the physical-form
+cores built with ``known=G_w[:, 0]`` integrate it in their observers and feed it forward through the
+regulator's steady state, so their disturbance estimate is the residual the signal does not explain.
+
 Estimator freeze.  ``saturated`` is +1 when the output stage clamped the request from above (p_max or
 the rising rate limit), -1 from below (the stroke-pressure floor), 0 otherwise.  The disturbance
 estimators freeze on +1 only: there the clutch is pushed hardest, can stick, and the capacity (2.5) is
@@ -24,6 +28,7 @@ import numpy as np
 
 from tcu.controllers.design import (
     Cancellation,
+    RegulatorDesign,
     augmented_model,
     design_regulator,
     design_uio,
@@ -52,22 +57,75 @@ def measured_indices(C: FloatArray) -> list[int]:
     return idx
 
 
-def equilibrium_state(model: LinearModel, y: FloatArray, u: FloatArray) -> FloatArray:
+def _known(model: LinearModel, known: FloatArray | None, w: float) -> FloatArray:
+    return np.zeros(model.A.shape[0]) if known is None else known * w
+
+
+def equilibrium_state(
+    model: LinearModel, y: FloatArray, u: FloatArray, known: FloatArray | None = None, w: float = 0.0
+) -> FloatArray:
     """State with the measured entries from ``y`` and each unmeasured one at its own row's equilibrium
     (``x_i' = 0`` given the others): a bumpless starting estimate."""
     idx = measured_indices(model.C)
     x = np.zeros(model.A.shape[0])
     x[idx] = y
+    g = _known(model, known, w)
     for i in range(len(x)):
         if i not in idx:
-            rest = model.A[i] @ x - model.A[i, i] * x[i] + model.B[i] @ u + model.e[i]
+            rest = model.A[i] @ x - model.A[i, i] * x[i] + model.B[i] @ u + model.e[i] + g[i]
             x[i] = -rest / model.A[i, i]
     return x
 
 
-def lumped_disturbance(model: LinearModel, W: FloatArray, x: FloatArray, u: FloatArray) -> FloatArray:
-    """Disturbance ``d`` (least squares) that holds ``x`` in equilibrium: ``W d = -(A x + B u + e)``."""
-    return np.asarray(np.linalg.lstsq(W, -(model.A @ x + model.B @ u + model.e), rcond=None)[0])
+def lumped_disturbance(
+    model: LinearModel,
+    W: FloatArray,
+    x: FloatArray,
+    u: FloatArray,
+    known: FloatArray | None = None,
+    w: float = 0.0,
+) -> FloatArray:
+    """Disturbance ``d`` (least squares) that holds ``x`` in equilibrium: ``W d = -(A x + B u + e + g w)``."""
+    rhs = -(model.A @ x + model.B @ u + model.e + _known(model, known, w))
+    return np.asarray(np.linalg.lstsq(W, rhs, rcond=None)[0])
+
+
+class _Tracking:
+    """Integral action's state: ``xi' = C_r x - r_m``, ``r_m`` the reference through the slip pole.
+
+    Integrating the error against the *nominal response* ``r_m' = p (r - r_m)`` rather than against ``r``
+    keeps a reference step from winding the integrator up (the feedback and the steady-state law
+    already track it); what remains is the error the model does not explain, e.g. behind a ramping load.
+    The integral holds while the input it asks for is clamped (anti-windup)."""
+
+    def __init__(
+        self,
+        C_r: FloatArray,
+        regulator: RegulatorDesign,
+        feedback_poles: list[float],
+        integral_poles: list[float] | None,
+    ) -> None:
+        self.C_r = C_r
+        self.K_i = regulator.K_i
+        self.enabled = bool(integral_poles)
+        self.pole = -float(feedback_poles[0])
+        self.xi = np.zeros(C_r.shape[0])
+        self.r_m = np.zeros(C_r.shape[0])
+
+    def reset(self, x: FloatArray) -> None:
+        self.xi = np.zeros(self.C_r.shape[0])
+        self.r_m = self.C_r @ x
+
+    def step(self, x: FloatArray, r: FloatArray, saturated: int, dt: float) -> FloatArray | None:
+        if not self.enabled:
+            return None
+        a = math.exp(-self.pole * dt)
+        self.r_m = a * self.r_m + (1.0 - a) * r
+        error = self.C_r @ x - self.r_m
+        if saturated and float(np.sign(-(self.K_i @ error)[0])) == float(saturated):
+            return self.xi
+        self.xi = self.xi + error * dt
+        return self.xi
 
 
 @dataclass
@@ -90,28 +148,36 @@ class DDobcCore:
         feedback_poles: list[float],
         observer_poles: list[float],
         cancellation: Cancellation = "steady",
+        known: FloatArray | None = None,
+        integral_poles: list[float] | None = None,
     ) -> None:
         self.model = model
         self.W = W
-        self.regulator = design_regulator(model, W, C_r, feedback_poles, cancellation)
+        self.regulator = design_regulator(model, W, C_r, feedback_poles, cancellation, known, integral_poles)
         A_a, B_a, e_a, C_a = augmented_model(model, W)
         self.L = observer_gain(A_a, C_a, observer_poles)
         self.F = A_a - self.L @ C_a  # observer error dynamics
-        self.G = np.hstack((B_a, self.L, e_a[:, None]))  # inputs [u; y; 1]
+        k_a = np.zeros(A_a.shape[0]) if known is None else np.concatenate((known, np.zeros(W.shape[1])))
+        self.G = np.hstack((B_a, self.L, e_a[:, None], k_a[:, None]))  # inputs [u; y; 1; w]
+        self.known = known
         self.n = model.A.shape[0]
         self.z = np.zeros(A_a.shape[0])
+        self.tracking = _Tracking(C_r, self.regulator, feedback_poles, integral_poles)
 
-    def reset(self, y: FloatArray, u0: FloatArray) -> None:
-        x0 = equilibrium_state(self.model, y, u0)
-        self.z = np.concatenate((x0, lumped_disturbance(self.model, self.W, x0, u0)))
+    def reset(self, y: FloatArray, u0: FloatArray, w: float = 0.0) -> None:
+        x0 = equilibrium_state(self.model, y, u0, self.known, w)
+        self.z = np.concatenate((x0, lumped_disturbance(self.model, self.W, x0, u0, self.known, w)))
+        self.tracking.reset(x0)
 
     @property
     def record(self) -> CoreRecord:
         return CoreRecord(self.z[: self.n], self.z[self.n :])
 
-    def step(self, y: FloatArray, r: FloatArray, u_applied: FloatArray, saturated: int, dt: float) -> FloatArray:
+    def step(
+        self, y: FloatArray, r: FloatArray, u_applied: FloatArray, saturated: int, dt: float, w: float = 0.0
+    ) -> FloatArray:
         n, h = _substeps(dt)
-        inputs = np.concatenate((u_applied, y, (1.0,)))
+        inputs = np.concatenate((u_applied, y, (1.0, w)))
         drive = self.G @ inputs
         z = self.z
         d_frozen = z[self.n :].copy() if saturated > 0 else None
@@ -120,7 +186,9 @@ class DDobcCore:
         if d_frozen is not None:
             z[self.n :] = d_frozen
         self.z = z
-        return self.regulator.law(z[: self.n], r, z[self.n :])
+        x = z[: self.n]
+        xi = self.tracking.step(x, r, saturated, dt)
+        return self.regulator.law(x, r, z[self.n :], w, xi)
 
 
 class IDobcCore:
@@ -144,12 +212,18 @@ class IDobcCore:
         rls_forgetting: float = 0.95,
         lms_mu: float = 0.05,
         cancellation: Cancellation = "steady",
+        known: FloatArray | None = None,
+        integral_poles: list[float] | None = None,
     ) -> None:
         if not svf_pole > 0:
             raise DesignError(f"SVF pole p must be > 0 rad/s, got {svf_pole}")
         self.model = model
         self.W = W
-        self.regulator = design_regulator(model, W, C_r, feedback_poles, cancellation)
+        self.regulator = design_regulator(model, W, C_r, feedback_poles, cancellation, known, integral_poles)
+        self.known = known
+        self._k = [0.0] * model.A.shape[0] if known is None else [float(v) for v in known]
+        self.w_filter = FirstOrderFilter(svf_pole)
+        self.tracking = _Tracking(C_r, self.regulator, feedback_poles, integral_poles)
         self.uio = design_uio(model, W, uio_rates)
         self.channels = [int(np.flatnonzero(col)[0]) for col in W.T]
         self.p = svf_pole
@@ -165,21 +239,24 @@ class IDobcCore:
         self._B = [[float(v) for v in row] for row in model.B]
         self._e = [float(v) for v in model.e]
         u = self.uio
-        self._wdrive = np.hstack((u.J, u.H, u.Ye[:, None]))
+        y_k = u.Y @ (known if known is not None else np.zeros(n))
+        self._wdrive = np.hstack((u.J, u.H, u.Ye[:, None], y_k[:, None]))
         self.w = np.zeros(n)
         self.x_bar = np.zeros(n)
         self.d_hat = np.zeros(len(self.channels))
 
-    def reset(self, y: FloatArray, u0: FloatArray) -> None:
-        x0 = equilibrium_state(self.model, y, u0)
+    def reset(self, y: FloatArray, u0: FloatArray, w: float = 0.0) -> None:
+        x0 = equilibrium_state(self.model, y, u0, self.known, w)
         self.w = x0 - self.uio.G @ y
+        self.w_filter.reset(w)
+        self.tracking.reset(x0)
         self.x_bar = x0
         for f, v in zip(self.x_filters, x0, strict=True):
             f.reset(float(v))
         for f, v in zip(self.u_filters, u0, strict=True):
             f.reset(float(v))
         self.one_filter.reset(1.0)
-        d0 = lumped_disturbance(self.model, self.W, x0, u0)
+        d0 = lumped_disturbance(self.model, self.W, x0, u0, self.known, w)
         for est, d in zip(self.estimators, d0, strict=True):
             est.theta0 = float(d)
             est.reset()
@@ -189,22 +266,25 @@ class IDobcCore:
     def record(self) -> CoreRecord:
         return CoreRecord(self.x_bar, self.d_hat)
 
-    def step(self, y: FloatArray, r: FloatArray, u_applied: FloatArray, saturated: int, dt: float) -> FloatArray:
+    def step(
+        self, y: FloatArray, r: FloatArray, u_applied: FloatArray, saturated: int, dt: float, w: float = 0.0
+    ) -> FloatArray:
         n, h = _substeps(dt)
-        drive = self._wdrive @ np.concatenate((y, u_applied, (1.0,)))
-        w = self.w
+        drive = self._wdrive @ np.concatenate((y, u_applied, (1.0, w)))
+        v = self.w
         N = self.uio.N
         for _ in range(n):
-            w = w + h * (N @ w + drive)  # (5.3), Euler
-        self.w = w
-        x_bar = w + self.uio.G @ y  # (5.2)
+            v = v + h * (N @ v + drive)  # (5.3), Euler
+        self.w = v
+        x_bar = v + self.uio.G @ y  # (5.2)
         self.x_bar = x_bar
         xb = [float(v) for v in x_bar]
         xf = [f.step(v, dt) for f, v in zip(self.x_filters, xb, strict=True)]  # (5.22)
         uf = [f.step(float(v), dt) for f, v in zip(self.u_filters, u_applied, strict=True)]  # (5.24)
         one_f = self.one_filter.step(1.0, dt)  # (5.25)
+        w_f = self.w_filter.step(w, dt)  # the measured input, filtered like u
         p = self.p
-        A, B, e = self._A, self._B, self._e
+        A, B, e, g = self._A, self._B, self._e, self._k
         for k, i in enumerate(self.channels):
             dxf = xb[i] - p * xf[i]  # (5.23) D x / F without a derivative
             z = (
@@ -212,10 +292,12 @@ class IDobcCore:
                 - sum(A[i][j] * xf[j] for j in range(self.n))
                 - sum(B[i][j] * uf[j] for j in range(len(uf)))
                 - e[i] * one_f
+                - g[i] * w_f
             )  # (5.27)
             if saturated <= 0:
                 self.d_hat[k] = self.estimators[k].step(z, one_f, dt)  # (5.31)-(5.36)
-        return self.regulator.law(x_bar, r, self.d_hat)
+        xi = self.tracking.step(x_bar, r, saturated, dt)
+        return self.regulator.law(x_bar, r, self.d_hat, w, xi)
 
 
 class DopcCore:
@@ -237,10 +319,13 @@ class DopcCore:
     closed-loop contraction per step.  Unmeasured states are integrated open loop from their own rows.
     """
 
-    def __init__(self, model: LinearModel, C_r: FloatArray, q_over_r: float, mu: float) -> None:
+    def __init__(
+        self, model: LinearModel, C_r: FloatArray, q_over_r: float, mu: float, known: FloatArray | None = None
+    ) -> None:
         if not (q_over_r > 0 and 0.0 < mu < 1.0):
             raise DesignError(f"DA-DOPC needs Q/R > 0 and 0 < mu < 1, got {q_over_r}, {mu}")
         self.model = model
+        self.known = known
         self.C_r = C_r
         self.idx = measured_indices(model.C)
         self.unmeasured = [i for i in range(model.A.shape[0]) if i not in self.idx]
@@ -253,8 +338,8 @@ class DopcCore:
         self.d_hat = np.zeros(C_r.shape[0])
         self._last_r: FloatArray | None = None
 
-    def reset(self, y: FloatArray, u0: FloatArray) -> None:
-        self.x = equilibrium_state(self.model, y, u0)
+    def reset(self, y: FloatArray, u0: FloatArray, w: float = 0.0) -> None:
+        self.x = equilibrium_state(self.model, y, u0, self.known, w)
         self.d_hat = np.zeros(self.C_r.shape[0])
         self._last_r = None
 
@@ -269,18 +354,27 @@ class DopcCore:
             self._gain_dt = dt
         return self._gain
 
-    def step(self, y: FloatArray, r: FloatArray, u_applied: FloatArray, saturated: int, dt: float) -> FloatArray:
+    def step(
+        self, y: FloatArray, r: FloatArray, u_applied: FloatArray, saturated: int, dt: float, w: float = 0.0
+    ) -> FloatArray:
         m = self.model
         x = self.x
         x_new = x.copy()
         x_new[self.idx] = y
+        g = _known(m, self.known, w)
         for i in self.unmeasured:  # open-loop reconstruction of unmeasured states
-            x_new[i] = x[i] + dt * (m.A[i] @ x + m.B[i] @ u_applied + m.e[i])
+            x_new[i] = x[i] + dt * (m.A[i] @ x + m.B[i] @ u_applied + m.e[i] + g[i])
         self.x = x_new
         if self._last_r is not None and saturated <= 0:
-            self.d_hat = self.d_hat + self.mu * (self.C_r @ x_new - self._last_r)  # (3.18)-(3.19)
+            step = self.mu * (self.C_r @ x_new - self._last_r)  # (3.18)-(3.19)
+            # conditional integration at the floor: the estimate is an integrator of the tracking error,
+            # and one that keeps pushing the input into its lower limit (a coast, where the clutch
+            # cannot raise the slip) only winds up
+            pushes_down = saturated < 0 and float((self._gain_for(dt) @ step)[0]) > 0.0
+            if not pushes_down:
+                self.d_hat = self.d_hat + step
         self._last_r = r
-        free = self.C_r @ (x_new + dt * (m.A @ x_new + m.e)) + self.d_hat  # C A_bar x + C e_bar + d_hat
+        free = self.C_r @ (x_new + dt * (m.A @ x_new + m.e + g)) + self.d_hat  # C A_bar x + C e_bar + d_hat
         return np.asarray(self._gain_for(dt) @ (r - free))
 
 
@@ -305,7 +399,7 @@ class PiCore:
         self.integral = np.zeros(C_r.shape[0])
         self.x = np.zeros(model.A.shape[0])
 
-    def reset(self, y: FloatArray, u0: FloatArray, integral_input: FloatArray | None = None) -> None:
+    def reset(self, y: FloatArray, u0: FloatArray, integral_input: FloatArray | None = None, w: float = 0.0) -> None:
         """Start with the integrator holding the input ``integral_input`` (bumpless), default none."""
         self.x = equilibrium_state(self.model, y, u0)
         self.integral = np.zeros(self.C_r.shape[0])
@@ -316,7 +410,10 @@ class PiCore:
     def record(self) -> CoreRecord:
         return CoreRecord(self.x, self.ki * self.integral)
 
-    def step(self, y: FloatArray, r: FloatArray, u_applied: FloatArray, saturated: int, dt: float) -> FloatArray:
+    def step(
+        self, y: FloatArray, r: FloatArray, u_applied: FloatArray, saturated: int, dt: float, w: float = 0.0
+    ) -> FloatArray:
+        """``w`` is accepted for a common signature; the PI's feed-forward lives in the shell."""
         m = self.model
         x = self.x.copy()
         x[self.idx] = y

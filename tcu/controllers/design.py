@@ -52,6 +52,12 @@ class RegulatorDesign:
     and the law is ``u = u_ss - K_c (z - z_ss)`` ((4.12) / (5.43) with ``N`` folded into ``u_ss``).
     With ``cancellation="pinv"`` the disturbance is left out of that system and cancelled instead by the
     thesis' ``u_d = -B^+ W d`` (4.7), (5.42).  In the thesis form (B = I) both coincide.
+
+    A measured exogenous input ``w`` (the engine torque broadcast on CAN, N·m) enters the same steady
+    state through ``V^T G_k w``: the disturbance estimate is then only what ``w`` does not explain.
+    With ``K_i`` (``integral_pole`` given) the law adds integral action on the tracking error,
+    ``u -= K_i xi``, ``xi' = C_r x - r``, with ``K_c`` and ``K_i`` placed together on the reachable
+    model augmented by ``xi``: a slowly ramping load then leaves no steady error.
     """
 
     V: FloatArray
@@ -66,21 +72,35 @@ class RegulatorDesign:
     B_pinv_W: FloatArray
     n_reach: int
     cancellation: Cancellation
+    VtGk: FloatArray
+    """``V^T G_k``: the measured exogenous inputs' columns on the reachable subspace."""
+    K_i: FloatArray
+    """Integral gain on the tracking error (zeros without integral action)."""
 
-    def law(self, x: FloatArray, r: FloatArray, d: FloatArray) -> FloatArray:
-        """Input ``u`` for state estimate ``x``, reference ``r`` and disturbance estimate ``d``."""
+    def law(
+        self, x: FloatArray, r: FloatArray, d: FloatArray, w: float = 0.0, xi: FloatArray | None = None
+    ) -> FloatArray:
+        """Input ``u`` for state estimate ``x``, reference ``r``, disturbance estimate ``d``, measured
+        exogenous input ``w`` and tracking-error integral ``xi``."""
         nr = self.n_reach
         m = float(self.w_hat @ x) if self.w_hat is not None else 0.0
-        rhs_top = -(self.A_cm * m + self.Vte)
+        rhs_top = -(self.A_cm * m + self.Vte + self.VtGk * w)
         if self.cancellation == "steady":
             rhs_top = rhs_top - self.VtW @ d
         rhs = np.concatenate((rhs_top, r - self.Crw * m))
         sol = self.M_inv @ rhs
         z_ss, u_ss = sol[:nr], sol[nr:]
         u = u_ss - self.K_c @ (self.V.T @ x - z_ss)
+        if xi is not None:
+            u = u - self.K_i @ xi
         if self.cancellation == "pinv":
             u = u - self.B_pinv_W @ d
         return np.asarray(u)
+
+    def known_input_gain(self) -> float:
+        """Steady-state ``du/dw`` of the law: how much input one unit of the measured input needs."""
+        rhs = np.concatenate((-self.VtGk, np.zeros(self.M_inv.shape[0] - self.n_reach)))
+        return float((self.M_inv @ rhs)[self.n_reach])
 
 
 def design_regulator(
@@ -89,8 +109,13 @@ def design_regulator(
     C_r: FloatArray,
     poles: list[float],
     cancellation: Cancellation = "steady",
+    known: FloatArray | None = None,
+    integral_poles: list[float] | None = None,
 ) -> RegulatorDesign:
-    """Place the reachable closed-loop poles of ``(A, B)`` at ``poles`` and build the tracking law."""
+    """Place the reachable closed-loop poles of ``(A, B)`` at ``poles`` and build the tracking law.
+
+    ``known`` is the column (n,) of a measured exogenous input (``G_w[:, 0]``: engine torque);
+    ``integral_poles`` (one per tracked output) adds integral action, placed with the state feedback."""
     A, B = model.A, model.B
     V = controllable_subspace(A, B)
     n, nr = A.shape[0], V.shape[1]
@@ -108,8 +133,18 @@ def design_regulator(
         Crw = np.zeros(C_r.shape[0])
     A_c = V.T @ A @ V
     B_c = V.T @ B
-    K_c = _place(A_c, B_c, poles)
     CrV = C_r @ V
+    p_out = C_r.shape[0]
+    if integral_poles:
+        if len(integral_poles) != p_out:
+            raise DesignError(f"need {p_out} integral poles, got {len(integral_poles)}")
+        A_x = np.block([[A_c, np.zeros((nr, p_out))], [CrV, np.zeros((p_out, p_out))]])
+        B_x = np.vstack((B_c, np.zeros((p_out, B.shape[1]))))
+        K_x = _place(A_x, B_x, [*poles, *integral_poles])
+        K_c, K_i = K_x[:, :nr], K_x[:, nr:]
+    else:
+        K_c = _place(A_c, B_c, poles)
+        K_i = np.zeros((B.shape[1], p_out))
     m_in = B.shape[1]
     top = np.hstack((A_c, B_c))
     bottom = np.hstack((CrV, np.zeros((C_r.shape[0], m_in))))
@@ -131,6 +166,8 @@ def design_regulator(
         B_pinv_W=np.linalg.pinv(B) @ W,
         n_reach=nr,
         cancellation=cancellation,
+        VtGk=V.T @ known if known is not None else np.zeros(nr),
+        K_i=K_i,
     )
 
 

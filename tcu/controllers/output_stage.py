@@ -42,6 +42,8 @@ class StageOutput:
     """Clutch torque capacity the commanded pressure gives, N·m."""
     saturation: int
     """+1 clamped from above (p_max or rising rate), -1 from below (floor or falling rate), 0 none."""
+    limit: int
+    """+1 at p_max, -1 at the floor, 0 otherwise: the position limits alone (rate limiting excluded)."""
     nonfinite: bool
     """The request was NaN/inf: the output went to 0 Pa."""
 
@@ -63,12 +65,26 @@ class OutputStage:
         self.clutch = clutch
         self.rate_limit = rate_limit
         self.p_max = clutch.p_max if p_max is None else p_max
-        self.p_stroke = clutch.spring_force / clutch.piston_area
+        self.stroke_tolerance = stroke_tolerance
+        self.nominal_gain = clutch.torque_per_newton * clutch.piston_area
+        """N·m per Pa above the kiss point, from the nominal clutch."""
+        self.nominal_stroke = clutch.spring_force / clutch.piston_area
         """Nominal stroke (kiss) pressure ``F_s / A``, Pa."""
-        self.p_floor = (1.0 - stroke_tolerance) * self.p_stroke
-        """Lowest pressure in slip control, Pa: the nominal kiss point less its part-to-part tolerance."""
-        self._k = clutch.torque_per_newton * clutch.piston_area  # N·m per Pa above stroke
+        self.calibrate(self.nominal_gain, self.nominal_stroke)
         self.pressure = 0.0
+
+    @property
+    def torque_per_pa(self) -> float:
+        """Clutch torque per Pa above the kiss point in use, N·m/Pa."""
+        return self._k
+
+    def calibrate(self, torque_per_pa: float, kiss_pa: float) -> None:
+        """Use a (learned) clutch calibration: ``T = torque_per_pa (p - kiss_pa)``."""
+        self._k = torque_per_pa
+        self.p_stroke = kiss_pa
+        """Stroke (kiss) pressure in use, Pa."""
+        self.p_floor = (1.0 - self.stroke_tolerance) * kiss_pa
+        """Lowest pressure in slip control, Pa: the kiss point less its part-to-part tolerance."""
 
     def reset(self, pressure: float = 0.0) -> None:
         self.pressure = min(max(pressure, 0.0), self.p_max) if math.isfinite(pressure) else 0.0
@@ -87,7 +103,7 @@ class OutputStage:
         the nominal kiss point."""
         if not math.isfinite(torque_request) or not math.isfinite(dt):
             self.pressure = 0.0
-            return StageOutput(0.0, 0.0, -1, True)
+            return StageOutput(0.0, 0.0, -1, -1, True)
         target = self.torque_to_pressure(torque_request)
         return self.ramp_to(target, self.rate_limit, dt, floor=self.p_floor if drive else self.p_stroke)
 
@@ -95,17 +111,18 @@ class OutputStage:
         """Move the pressure towards ``target`` Pa at most ``rate`` Pa/s, within [0, p_max]."""
         if not (math.isfinite(target) and math.isfinite(rate) and math.isfinite(dt)):
             self.pressure = 0.0
-            return StageOutput(0.0, 0.0, -1, True)
+            return StageOutput(0.0, 0.0, -1, -1, True)
         sat = 0
         lo = min(max(floor, 0.0), self.p_max)
         if target > self.p_max:
             target, sat = self.p_max, 1
         elif target < lo:
             target, sat = lo, -1
+        limit = sat
         step = max(rate, 0.0) * max(dt, 0.0)
         if target > self.pressure + step:
-            target, sat = self.pressure + step, 1
+            target, sat, limit = self.pressure + step, 1, 0
         elif target < self.pressure - step:
-            target, sat = self.pressure - step, -1
+            target, sat, limit = self.pressure - step, -1, 0
         self.pressure = min(max(target, 0.0), self.p_max)
-        return StageOutput(self.pressure, self.capacity(self.pressure), sat, False)
+        return StageOutput(self.pressure, self.capacity(self.pressure), sat, limit, False)

@@ -25,6 +25,8 @@ from typing import Literal
 
 import numpy as np
 
+from tcu.controllers.actuator import ActuatorLead, ActuatorModel
+from tcu.controllers.adaptation import Calibration, ClutchAdaptation
 from tcu.controllers.core import DDobcCore, DopcCore, IDobcCore, PiCore
 from tcu.controllers.design import Cancellation
 from tcu.controllers.estimators import EstimatorKind
@@ -47,10 +49,12 @@ Core = DDobcCore | IDobcCore | DopcCore | PiCore
 class ControllerConfig:
     """Tuning of every controller (physical form defaults), validated."""
 
-    slip_pole: float = 15.0
-    """rad/s, closed-loop slip pole of the state-feedback designs."""
-    observer_poles: tuple[float, ...] = (-40.0, -45.0, -50.0, -55.0, -60.0)
-    """D-DOBC augmented observer poles, rad/s (5 = 3 states + 2 disturbances)."""
+    slip_pole: float = 13.0
+    """rad/s, closed-loop slip pole of the state-feedback designs: the fastest that gives I-DOBC 45 deg
+    of phase margin on the nominal model with the nominal actuator (``tcc-study margins --design``)."""
+    observer_poles: tuple[float, ...] = (-12.0, -13.2, -14.4, -15.6, -16.8)
+    """D-DOBC augmented observer poles, rad/s (5 = 3 states + 2 disturbances): the fastest set (slowest
+    pole x 1.0..1.4) that gives 45 deg of phase margin with the slip pole above (same rule)."""
     uio_rates: tuple[float, ...] = (100.0, 100.0)
     """I-DOBC UIO error rates of the measured directions, 1/s."""
     svf_pole: float = 50.0
@@ -62,22 +66,48 @@ class ControllerConfig:
     lms_mu: float = 0.05
     cancellation: Cancellation = "steady"
     """``steady``: the gain that cancels the disturbance's effect on slip; ``pinv``: the thesis' B^+."""
-    dopc_q_over_r: float = 3.0e4
-    """Thesis' 'slow' Q/R (Chapter 6); normalised so it gives the same per-step contraction here."""
+    dopc_q_over_r: float = 1.5e4
+    """Q/R, normalised so it gives the same per-step contraction as in the thesis form: the fastest with
+    6 dB of gain margin on the nominal model (no Q/R reaches 45 deg; the thesis' 'slow' 3e4 leaves 0.2 dB
+    once the actuator and the driveline's compliance are in the loop)."""
     dopc_mu: float = 0.02
-    pi_bandwidth: float = 8.0
+    pi_bandwidth: float = 10.0
+    """rad/s, the PI's natural frequency: the fastest with 45 deg of phase margin and 6 dB of gain margin
+    (same rule; the gain margin at the driveline mode decides)."""
     pi_damping: float = 0.9
     rate_limit: float = 100e5
     """Output stage pressure rate limit, Pa/s (100 bar/s)."""
     stroke_tolerance: float = 0.25
     """Part-to-part tolerance of the kiss point, fraction of the nominal stroke pressure: slip control may
     go this far below it (see :mod:`tcu.controllers.output_stage`)."""
+    integral_pole: float = 3.0
+    """rad/s, integral action of the state-feedback designs (0: none): removes the steady error a slowly
+    ramping load leaves behind a constant-disturbance observer; well below the slip pole."""
+    feedforward: bool = True
+    """ENGINE_TORQUE as a measured disturbance (feed-forward) in every controller."""
+    feedforward_lead: bool = False
+    """Lead the feed-forward by ``torque_signal_latency`` (off: with the actuator lead on the whole
+    request, the extra lead raised the tip-in peak on the nominal plant, 7.1 -> 8.5 RPM)."""
+    torque_signal_latency: float = 0.025
+    """s, how late ENGINE_TORQUE reports the engine's torque: the ECM torque model's lag (~20 ms) plus half
+    its 10 ms cycle -- a calibration of the powertrain CAN signal, from the ECM's specification."""
+    actuator_lead: float = 0.3
+    """Ratio alpha of the lead ``(tau s + 1)/(alpha tau s + 1)`` on the torque request, ``tau`` the
+    nominal actuator lag: it cancels the lag's pole up to 1/(alpha tau); 1 disables it."""
+    adaptation: bool = True
+    """Learn the clutch's torque per Pa and kiss point in a held slip."""
 
     def __post_init__(self) -> None:
         for name in ("slip_pole", "svf_pole", "dopc_q_over_r", "pi_bandwidth", "pi_damping", "rate_limit"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ConfigError(f"controller config: {name} must be a finite positive number, got {v!r}")
+        if not (math.isfinite(self.actuator_lead) and 0.05 <= self.actuator_lead <= 1.0):
+            raise ConfigError("controller config: actuator_lead must be within 0.05..1")
+        if not (math.isfinite(self.torque_signal_latency) and 0.0 <= self.torque_signal_latency <= 0.5):
+            raise ConfigError("controller config: torque_signal_latency must be within 0..0.5 s")
+        if not (math.isfinite(self.integral_pole) and self.integral_pole >= 0.0):
+            raise ConfigError("controller config: integral_pole must be a finite number >= 0 rad/s")
         if not 0.0 < self.rls_forgetting <= 1.0:
             raise ConfigError("controller config: rls_forgetting must be in (0, 1]")
         for name in ("lms_mu", "dopc_mu"):
@@ -114,8 +144,10 @@ def physical_core(name: ControllerName, model: LinearModel, cfg: ControllerConfi
     """The core of controller ``name`` for the physical single-input model."""
     C_r = SLIP_ROW[None, :]
     poles = [-cfg.slip_pole, _stator_pole(model)]
+    known = model.G_w[:, 0] if cfg.feedforward else None  # ENGINE_TORQUE on the pump shaft
+    integral = [-cfg.integral_pole] if cfg.integral_pole > 0 else None
     if name == "ddobc":
-        return DDobcCore(model, PHYSICAL_W, C_r, poles, list(cfg.observer_poles), cfg.cancellation)
+        return DDobcCore(model, PHYSICAL_W, C_r, poles, list(cfg.observer_poles), cfg.cancellation, known, integral)
     if name == "idobc":
         return IDobcCore(
             model,
@@ -128,9 +160,11 @@ def physical_core(name: ControllerName, model: LinearModel, cfg: ControllerConfi
             cfg.rls_forgetting,
             cfg.lms_mu,
             cfg.cancellation,
+            known,
+            integral,
         )
     if name == "dopc":
-        return DopcCore(model, C_r, cfg.dopc_q_over_r, cfg.dopc_mu)
+        return DopcCore(model, C_r, cfg.dopc_q_over_r, cfg.dopc_mu, known)
     if name == "pi":
         return PiCore(model, C_r, cfg.pi_bandwidth, cfg.pi_damping)
     raise ConfigError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}")
@@ -146,12 +180,26 @@ class ControlRecord:
     saturation: int = 0
     disturbance: float = 0.0
     """Estimated slip disturbance as the clutch torque that cancels it, N·m."""
+    feedforward: float = 0.0
+    """Clutch torque asked for by the measured engine torque (lead included), N·m."""
     faults: Fault = Fault.NONE
 
 
 @dataclass
 class SlipController:
-    """Physical-form controller: a core, engine-torque feedforward (PI only) and the output stage.
+    """Physical-form controller: a core, the engine-torque feed-forward, the actuator prediction, the
+    clutch adaptation and the output stage.
+
+    * ENGINE_TORQUE is a measured disturbance for every controller: the model-based cores take it as the
+      known input ``w`` (observer and regulator), the PI adds ``T_e - T_pump(omega_p, omega_p - s*)``.
+      While the signal is invalid the last valid value is held, so a change then reaches the
+      disturbance estimate instead (estimation alone); before any valid value ``w = 0``.
+    * A lead of ``lead_time`` (ENGINE_TORQUE's latency) on the feed-forward, and the actuator lead
+      :class:`ActuatorLead` on the whole request: the loop is designed for the actuator the thesis leaves
+      out (margins: :mod:`tcc_tools.margins`).
+    * The observers integrate the clutch torque the actuator model predicts, not the command.
+    * With ``adaptation`` the stage's calibration follows :class:`ClutchAdaptation` while the shell
+      allows learning (``learn``).
 
     Pure object.  ``step`` never raises: a non-finite input, state or output releases the clutch
     (0 Pa) and sets :attr:`Fault.CONTROLLER_NONFINITE`; the caller resets it before reuse.
@@ -161,12 +209,23 @@ class SlipController:
     core: Core
     model: LinearModel
     stage: OutputStage
-    feedforward: CapacityMap | None
-    """The PI's calibration: engine torque minus the converter's pump capacity at the measured speeds."""
+    capacity_map: CapacityMap
+    actuator: ActuatorModel
+    adaptation: ClutchAdaptation | None = None
+    feedforward: bool = True
+    lead_time: float = 0.0
+    ff_gain: float = 1.0
+    """Steady clutch torque per N·m of engine torque in the core's law (the lead's gain)."""
+    lead: ActuatorLead | None = None
+    """Lead on the torque request against the actuator's lag."""
     _applied: float = 0.0
-    _saturation: int = 0
-    _slip_gain: float = field(init=False, default=0.0)
+    _limit: int = 0
+    _te: float = math.nan
+    _te_lp: float = math.nan
     record: ControlRecord = field(default_factory=ControlRecord)
+
+    LEAD_FILTER = 50.0
+    """rad/s: ENGINE_TORQUE (a 10 ms staircase) is low-passed at this pole before its rate is taken."""
 
     def __post_init__(self) -> None:
         self._slip_gain = float(-(SLIP_ROW @ self.model.B)[0])
@@ -178,62 +237,102 @@ class SlipController:
     def reset(self, omega_p: float, omega_t: float, pressure: float, engine_torque: float = math.nan) -> None:
         """Bumpless start from measured speeds and the pressure currently applied."""
         self.stage.reset(pressure)
+        self.actuator.reset(self.stage.pressure)
         self._applied = self.stage.capacity(self.stage.pressure)
-        self._saturation = 0
+        if self.lead is not None:
+            self.lead.reset(self._applied)
+        self._limit = 0
+        if math.isfinite(engine_torque):
+            self._te = engine_torque
+        self._te_lp = self._te
+        w = self._w()
         y = np.array([omega_p, omega_t])
         u0 = np.array([self._applied])
         if isinstance(self.core, PiCore):
-            ff = self._feedforward(omega_p, omega_p - omega_t, engine_torque)
+            ff = self._pi_feedforward(omega_p, omega_p - omega_t)
             self.core.reset(y, u0, integral_input=np.array([self._applied - ff]))
         else:
-            self.core.reset(y, u0)
+            self.core.reset(y, u0, w)
         self.record = ControlRecord(pressure=self.stage.pressure, applied_torque=self._applied)
 
-    def _feedforward(self, omega_p: float, slip_target: float, engine_torque: float) -> float:
+    def _w(self) -> float:
+        return self._te if self.feedforward and math.isfinite(self._te) else 0.0
+
+    def _pi_feedforward(self, omega_p: float, slip_target: float) -> float:
         """``T_ff = T_engine - T_pump(omega_p, omega_p - s*)``: the clutch torque that balances the pump
-        shaft at the *target* slip, with the converter's capacity from the TCU's calibration map (a
-        production TCU's K-factor table; here computed from the nominal Table 2.1 converter).  Evaluated
-        at the target, not the measured slip: the capacity falls as slip falls, and fed back it would
-        cancel most of the PI's proportional gain (measured: a 1.2 s oscillation reaching 10 RPM).  0
-        without a valid engine torque signal."""
-        if self.feedforward is None or not math.isfinite(engine_torque):
+        shaft at the *target* slip, with the converter's capacity from the TCU's K-factor map.  At the
+        target, not the measured slip: fed back, the capacity's slope would cancel the PI's
+        proportional gain."""
+        if not (self.feedforward and math.isfinite(self._te)):
             return 0.0
-        return max(engine_torque - self.feedforward.pump_torque(omega_p, omega_p - slip_target), 0.0)
+        return max(self._te - self.capacity_map.pump_torque(omega_p, omega_p - slip_target), 0.0)
+
+    def _lead(self, engine_torque: float, dt: float) -> float:
+        """``lead_time * ff_gain * dT_e/dt`` of the low-passed engine torque, N·m (0 while invalid)."""
+        if not (self.feedforward and self.lead_time > 0.0 and math.isfinite(engine_torque)):
+            self._te_lp = self._te
+            return 0.0
+        if not math.isfinite(self._te_lp):
+            self._te_lp = engine_torque
+        a = math.exp(-self.LEAD_FILTER * dt)
+        rate = self.LEAD_FILTER * (engine_torque - self._te_lp)
+        self._te_lp = a * self._te_lp + (1.0 - a) * engine_torque
+        return self.lead_time * self.ff_gain * rate
 
     def step(
-        self, omega_p: float, omega_t: float, slip_target: float, engine_torque: float, dt: float
+        self,
+        omega_p: float,
+        omega_t: float,
+        slip_target: float,
+        engine_torque: float,
+        dt: float,
+        learn: bool = False,
     ) -> ControlRecord:
         """One control tick: measured speeds (rad/s), slip target (rad/s), broadcast engine torque
-        (N·m, NaN when unknown) and the real ``dt`` (s).  Returns the record with the pressure (Pa)."""
+        (N·m, NaN when unknown), the real ``dt`` (s) and whether the shell allows the clutch adaptation
+        to learn (a held slip, no fault).  Returns the record with the pressure (Pa)."""
         rec = self.record
         faults = Fault.NONE
         try:
             if not (math.isfinite(omega_p) and math.isfinite(omega_t) and math.isfinite(slip_target) and dt > 0):
                 raise FloatingPointError
+            te_valid = math.isfinite(engine_torque)
+            if te_valid:
+                self._te = engine_torque
             u = self.core.step(
                 np.array([omega_p, omega_t]),
                 np.array([slip_target]),
                 np.array([self._applied]),
-                self._saturation,
+                self._limit,
                 dt,
+                w=self._w(),
             )
-            request = float(u[0])
+            ff = self._lead(engine_torque, dt)
             if isinstance(self.core, PiCore):
-                request += self._feedforward(omega_p, slip_target, engine_torque)
+                ff += self._pi_feedforward(omega_p, slip_target)
+            request = float(u[0]) + ff
+            if self.lead is not None:
+                request = self.lead.step(request, dt)
             out = self.stage.step(request, dt, drive=omega_p >= omega_t)
             if out.nonfinite:
                 raise FloatingPointError
+            applied = self.actuator.step(out.pressure, dt)
+            if self.adaptation is not None:
+                ok = learn and te_valid and out.saturation == 0
+                cal = self.adaptation.step(omega_p, omega_t, engine_torque, applied, dt, ok)
+                if cal.updates and ok:
+                    self.stage.calibrate(cal.torque_per_pa, cal.kiss_pa)
         except (FloatingPointError, ValueError, ArithmeticError, np.linalg.LinAlgError):
             self.stage.reset(0.0)
-            self._applied, self._saturation = 0.0, 0
+            self._applied, self._limit = 0.0, 0
             rec.pressure, rec.torque_request, rec.applied_torque = 0.0, math.nan, 0.0
             rec.saturation, rec.faults = 0, Fault.CONTROLLER_NONFINITE
             return rec
-        self._applied, self._saturation = out.applied_torque, out.saturation
+        self._applied, self._limit = self.stage.capacity(applied), out.limit
         if out.saturation:
             faults |= Fault.OUTPUT_SATURATED
         rec.pressure, rec.torque_request, rec.applied_torque = out.pressure, request, out.applied_torque
-        rec.saturation, rec.faults = out.saturation, faults
+        rec.saturation, rec.faults, rec.feedforward = out.saturation, faults, ff
         rec.disturbance = self._disturbance(dt)
         return rec
 
@@ -251,17 +350,42 @@ class SlipController:
 
 
 def make_slip_controller(
-    name: str, nominal: NominalModel | None = None, config: ControllerConfig | None = None
+    name: str,
+    nominal: NominalModel | None = None,
+    config: ControllerConfig | None = None,
+    calibration: Calibration | None = None,
 ) -> SlipController:
-    """Build the physical-form controller ``name`` from the TCU's nominal model."""
+    """Build the physical-form controller ``name`` from the TCU's nominal model (and a stored clutch
+    calibration, default the nominal clutch's)."""
     name = _controller_name(name)
     nominal = nominal or NominalModel()
     cfg = config or ControllerConfig()
     model = physical_form(nominal)
     core = physical_core(name, model, cfg)
     stage = OutputStage(nominal.clutch, rate_limit=cfg.rate_limit, stroke_tolerance=cfg.stroke_tolerance)
-    capacity = CapacityMap(nominal.converter) if name == "pi" else None
-    return SlipController(name=name, core=core, model=model, stage=stage, feedforward=capacity)
+    capacity = CapacityMap(nominal.converter)
+    nominal_cal = Calibration(stage.nominal_gain, stage.nominal_stroke)
+    cal = calibration or nominal_cal
+    stage.calibrate(cal.torque_per_pa, cal.kiss_pa)
+    adaptation = None
+    if cfg.adaptation:
+        adaptation = ClutchAdaptation(nominal_cal, capacity, nominal.pump_side_inertia)
+        adaptation.reset(cal)
+    act = nominal.actuator
+    ff_gain = core.regulator.known_input_gain() if isinstance(core, (DDobcCore, IDobcCore)) else 1.0
+    return SlipController(
+        name=name,
+        core=core,
+        model=model,
+        stage=stage,
+        capacity_map=capacity,
+        actuator=ActuatorModel(act),
+        adaptation=adaptation,
+        feedforward=cfg.feedforward,
+        lead_time=cfg.torque_signal_latency if cfg.feedforward_lead else 0.0,
+        ff_gain=ff_gain,
+        lead=ActuatorLead(act.time_constant, cfg.actuator_lead) if cfg.actuator_lead < 1.0 else None,
+    )
 
 
 @dataclass(frozen=True)
