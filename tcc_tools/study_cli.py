@@ -187,7 +187,7 @@ def cmd_levels(args: argparse.Namespace) -> int:
     rows = run_sweep(
         spec, args.out, workers=args.workers, scheduler=args.scheduler, progress=not args.no_progress, command=command
     )
-    print(f"tcc-study: {len(rows)} runs -> {args.out}/results.csv, table.md, thesis-claims.md, figures")
+    print(f"tcc-study: {len(rows)} runs -> {args.out}/results.csv, table.md, figures")
     return 0
 
 
@@ -298,6 +298,9 @@ def build_parser() -> argparse.ArgumentParser:
     inj.add_argument("--seed", type=int, default=0)
     inj.add_argument("--dbc", metavar="FILE", help="the CAN contract (default: the embedded one)")
     inj.set_defaults(func=cmd_inject)
+    from tcc_tools.thesis_study import add_thesis_parser
+
+    add_thesis_parser(sub)
     f = sub.add_parser("faults", help="list the built-in fault sets")
     f.add_argument("--list", action="store_true", help="the default; kept for the documented spelling")
     f.set_defaults(func=cmd_faults)

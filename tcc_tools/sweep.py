@@ -1,4 +1,6 @@
-"""``tcc-study sweep``: controllers x levels x seeds x plants (x mismatch x torque-signal error).
+"""``tcc-study levels``: controllers x levels of the thesis' abstract disturbance x seeds x plants (x mismatch x
+torque-signal error).  The thesis' own study with its readings and variants is ``tcc-study thesis``
+(:mod:`tcc_tools.thesis_study`); the physical-disturbance study is ``tcc-study sweep``.
 
 Plants: ``thesis`` -- the thesis' own setup in process (:mod:`tcc_tools.thesis_plant`); ``nonlinear`` --
 the emulator and the TCU over the virtual bus in lockstep (:func:`tcc_tools.runner.run_closed_loop`,
@@ -6,8 +8,8 @@ the same code path as ``tcc-study run``).  Every run is a pure function of its t
 processes and a Dask cluster (``--scheduler``) give the same results.
 
 Outputs in ``--out``: ``results.csv`` (one row per run), ``table.md`` (mean ± std over seeds),
-``thesis-claims.md`` (the thesis' findings beside ours), ``slip_level_<L>.png`` (slip traces per level,
-in the style of the thesis' Figs 6.1-6.15) and ``summary.png``.
+``slip_level_<L>.png`` (slip traces per level, in the style of the thesis' Figs 6.1-6.15) and
+``summary.png``.
 """
 
 from __future__ import annotations
@@ -206,87 +208,6 @@ def _group(rows: Iterable[dict[str, Any]], plant: str, c: str, level: float) -> 
     ]
 
 
-def write_claims(rows: list[dict[str, Any]], path: Path, command: str) -> None:
-    """The thesis' Chapter 6 findings beside ours, each judged on lock-ups (entries into slip < 5 RPM)."""
-
-    def lock(plant: str, c: str, level: float) -> float:
-        return _stats(_group(rows, plant, c, level), "lockup_events")[0]
-
-    def holds(plant: str, c: str, level: float) -> bool | None:
-        v = lock(plant, c, level)
-        return None if math.isnan(v) else v == 0
-
-    def verdict(ok: bool | None) -> str:
-        return "not run" if ok is None else ("reproduced" if ok else "**not reproduced**")
-
-    def fig(plant: str, c: str, levels: Iterable[float]) -> str:
-        parts = []
-        for lv in levels:
-            v = lock(plant, c, lv)
-            if not math.isnan(v):
-                parts.append(f"{lv:g} %: {v:.1f}")
-        return "; ".join(parts) if parts else "n/a"
-
-    lines = [
-        "# The thesis' Chapter 6 findings against ours",
-        "",
-        f"Regenerate: `{command}`",
-        "",
-        "Judged on lock-ups (mean entries into true slip < 5 RPM per run, over seeds) after slip control has",
-        "settled. `thesis` is the thesis' own setup (linear model, B = I, all states measured, no actuator",
-        "limit); `nonlinear` is our emulator and the TCU over the virtual bus (one clutch actuator with",
-        "hydraulic lag, tone-wheel sensors, firing pulses, a compliant driveline).",
-        "",
-        "| thesis finding | plant | our lock-ups per run (level: mean) | verdict |",
-        "|---|---|---|---|",
-    ]
-    plants = sorted({r["plant"] for r in rows})
-    for plant in plants:
-        dopc = [holds(plant, "dopc", lv) for lv in (25.0, 50.0, 100.0)]
-        v = None if None in dopc else bool(dopc[0] and dopc[1] and not dopc[2])
-        lines.append(
-            f"| DA-DOPC holds slip up to about 25-50 % (and not beyond) | {plant} | "
-            f"{fig(plant, 'dopc', (25.0, 50.0, 100.0))} | {verdict(v)} |"
-        )
-        ddobc = [holds(plant, "ddobc", lv) for lv in (10.0, 25.0, 100.0)]
-        v = None if None in ddobc else bool(ddobc[0] and ddobc[1] and not ddobc[2])
-        lines.append(
-            f"| D-DOBC robust to 10-25 %, marginal at 50 %, fails at 100 % | {plant} | "
-            f"{fig(plant, 'ddobc', (10.0, 25.0, 50.0, 100.0))} | {verdict(v)} |"
-        )
-        v = holds(plant, "idobc", 100.0)
-        err = _stats(_group(rows, plant, "idobc", 100.0), "state_error_p99_rpm")[0]
-        extra = f"; p99 per-state error {err:.1f} RPM" if not math.isnan(err) else ""
-        lines.append(
-            f"| I-DOBC holds slip at 100 % with about ±5 RPM cancellation error | {plant} | "
-            f"{fig(plant, 'idobc', (50.0, 100.0))}{extra} | {verdict(v)} |"
-        )
-    lines += [
-        "",
-        "## Why we differ where we do",
-        "",
-        '* **Disturbance scaling.** We read "% of state RPM" literally (3σ of d = level % of the operating',
-        "  speed, in (rad/s)/s, entering x' as (2.47) writes). In the thesis form, with every state measured",
-        "  without noise and no actuator limit, the observer-based controllers then cancel even 100 %;",
-        "  the thesis' D-DOBC failure at 100 % is not reproduced by the algorithm as written with any",
-        "  observer faster than the disturbance. We did not rescale the disturbance to force agreement.",
-        "* **What the disturbance means on a physical plant.** Applied literally to each state of the nonlinear",
-        "  plant, the level-L disturbance on the turbine state is an acceleration of L % x 1575 RPM/3 per",
-        "  second of the turbine shaft *with the vehicle on it*: at 100 % about 640 N·m RMS on the vehicle.",
-        "  No clutch can counter that -- it moves torque between pump and turbine, it cannot hold the",
-        "  vehicle -- so at 50-100 % the turbine overruns the pump (negative minimum slip in table.md)",
-        "  whatever the controller. The thesis' linear model has no vehicle and B = I acts on every state.",
-        "* **One actuator.** On the nonlinear plant the TCU has one clutch torque, a 25 ms hydraulic delay",
-        "  plus lag, and tone-wheel speeds: cancellation bandwidth is limited by the hydraulics, not by the",
-        "  estimator, and the engine's firing ripple (±12-16 RPM at 40 Hz) sits on top of the disturbance.",
-        "  Lock-ups there come from the 25 RPM phase, where ripple plus disturbance reach the slip target.",
-        "* **Cancellation error.** The thesis quotes ±5 RPM for I-DOBC at 100 %; our column gives the",
-        "  99th percentile of the largest per-state error in steady tracking (0.3 s after each target step",
-        "  excluded).",
-    ]
-    path.write_text("\n".join(lines) + "\n")
-
-
 def write_figures(results: list[dict[str, Any]], out: Path) -> list[Path]:
     import matplotlib
 
@@ -385,6 +306,5 @@ def run_sweep(
             w.writerow({k: r.get(k, "") for k in CSV_FIELDS})
     cmd = command or "tcc-study sweep --out DIR"
     write_table(rows, out / "table.md", cmd)
-    write_claims(rows, out / "thesis-claims.md", cmd)
     write_figures(results, out)
     return rows

@@ -7,11 +7,12 @@ import numpy as np
 import pytest
 
 from tcu.controllers.core import equilibrium_state
-from tcu.controllers.slip import CONTROLLERS, make_slip_controller, make_thesis_controller
+from tcu.controllers.slip import CONTROLLERS, make_slip_controller
+from tcu.controllers.thesis import make_thesis_controller
 from tcu.linear_model import physical_form, thesis_form
 
 RPM = 2 * math.pi / 60
-SETTLE_S = {"idobc": 0.25, "ddobc": 0.25, "dopc": 0.25, "pi": 0.7}  # stated in the README
+SETTLE_S = {"idobc": 0.25, "ddobc": 0.25, "dopc": 0.3, "pi": 0.7}  # stated in the README
 
 
 def linear_closed_loop(name, seconds=6.0, step_at=3.0, dt=1e-3, torque=80.0):

@@ -55,7 +55,7 @@ def test_40hz_sinusoid_amplitude_and_phase(estimator):
     With a constant regressor 1_f both reduce to a first-order filter in
     steady state (RLS gain 1 - lambda, NLMS gain mu): with lambda = 1 - mu they are identical, RLS only
     converging faster from its large initial covariance.  The figures printed are the measured ones."""
-    from tcu.controllers.slip import ThesisConfig, make_thesis_controller
+    from tcu.controllers.thesis import ThesisConfig, make_thesis_controller
 
     m = thesis_form()
     core = make_thesis_controller("idobc", config=ThesisConfig(estimator=estimator))

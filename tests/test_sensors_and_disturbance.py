@@ -155,3 +155,28 @@ def test_sensor_signals_are_bit_identical_for_a_seed():
 
     assert run(4) == run(4)
     assert run(4) != run(5)
+
+
+def test_disturbance_readings_scale_and_shape():
+    import math
+
+    import pytest
+
+    from tcu.errors import ConfigError
+
+    op = (157.0, 152.0, 150.0)
+
+    def series(reading, n=3000):
+        d = ThesisDisturbance(10, op, 4, reading=reading)
+        return np.array([d.step(1e-3) for _ in range(n)])
+
+    base = series("accel")
+    assert np.allclose(series("rpm-number"), base * 60.0 / (2.0 * math.pi))
+    assert np.allclose(series("per-sample"), base / 1e-3)
+    assert np.allclose(series("accel-x6"), 6.0 * base)
+    # speed: the state is offset by the filtered impulse train itself (3 sigma = L % of the state)
+    speed = series("speed", 20000)
+    offset = np.cumsum(speed, axis=0) * 1e-3
+    assert np.allclose(offset.std(axis=0), 0.10 * np.array(op) / 3, rtol=0.15)
+    with pytest.raises(ConfigError):
+        ThesisDisturbance(10, op, 4, reading="volts")

@@ -1,4 +1,5 @@
-"""A reduced sweep end to end, and the same sweep on a local Dask cluster giving the same results."""
+"""A reduced level sweep (`tcc-study levels`) end to end, and the same sweep on a local Dask cluster giving the
+same results."""
 
 import csv
 import math
@@ -19,15 +20,13 @@ def test_reduced_sweep_writes_every_output(tmp_path):
     spec = SweepSpec(
         controllers=("idobc", "pi"), levels=(0.0, 100.0), seeds=1, plants=("thesis", "nonlinear"), duration=5.5
     )
-    rows = run_sweep(spec, tmp_path, workers=2, progress=False, command="tcc-study sweep (test)")
+    rows = run_sweep(spec, tmp_path, workers=2, progress=False, command="tcc-study levels (test)")
     assert len(rows) == 8
     csv_rows = _rows(tmp_path / "results.csv")
     assert len(csv_rows) == 8 and {r["plant"] for r in csv_rows} == {"thesis", "nonlinear"}
     assert all(r["mismatch_pct"] == "0.0" for r in csv_rows)
     table = (tmp_path / "table.md").read_text()
-    assert table.count("| thesis | idobc |") == 2 and "tcc-study sweep (test)" in table
-    claims = (tmp_path / "thesis-claims.md").read_text()
-    assert "I-DOBC holds slip at 100 %" in claims
+    assert table.count("| thesis | idobc |") == 2 and "tcc-study levels (test)" in table
     for name in ("summary.png", "slip_level_0.png", "slip_level_100.png"):
         assert (tmp_path / name).stat().st_size > 10_000
 

@@ -3,7 +3,8 @@
 :func:`make_slip_controller` builds one of ``idobc``, ``ddobc``, ``dopc``, ``pi`` for the physical
 single-input plant from the TCU's nominal model: one input (clutch torque, then pressure through the
 shared :class:`OutputStage`), pump and turbine speed measured, stator estimated.
-:func:`make_thesis_controller` builds the same laws on the thesis' ``B = I, C = I`` model.
+:func:`tcu.controllers.thesis.make_thesis_controller` builds the same laws on the thesis' ``B = I, C = I``
+model, as printed and as tuned here.
 
 Design choices (physical form, from the nominal model only -- never from the emulator's parameters)
 -------------------------------------------------------------------------------------------------
@@ -34,8 +35,8 @@ from tcu.controllers.output_stage import OutputStage
 from tcu.converter import CapacityMap
 from tcu.errors import ConfigError
 from tcu.faults import Fault
-from tcu.linear_model import SLIP_ROW, FloatArray, LinearModel, physical_form, thesis_form
-from tcu.params import NominalModel, TorqueConverterParams
+from tcu.linear_model import SLIP_ROW, FloatArray, LinearModel, physical_form
+from tcu.params import NominalModel
 
 ControllerName = Literal["idobc", "ddobc", "dopc", "pi"]
 CONTROLLERS: tuple[ControllerName, ...] = ("idobc", "ddobc", "dopc", "pi")
@@ -386,53 +387,3 @@ def make_slip_controller(
         ff_gain=ff_gain,
         lead=ActuatorLead(act.time_constant, cfg.actuator_lead) if cfg.actuator_lead < 1.0 else None,
     )
-
-
-@dataclass(frozen=True)
-class ThesisConfig:
-    """Thesis-form tuning (B = I, C = I).  The thesis gives no pole values; these follow its text:
-    observers faster than the state feedback, a 'fast' observer for D-DOBC (Fig. 4.5), Q/R = 3e4
-    ('slow', Chapter 6) for DA-DOPC, and I-DOBC estimates above the disturbance's 20 Hz corner (its
-    Figs 5.8-5.11 track the disturbance closely): SVF pole 1000 rad/s, RLS lambda 0.8 / LMS mu 0.2 per
-    ms (~220 rad/s).  The thesis form measures all states noise-free, so nothing limits these."""
-
-    feedback_poles: tuple[float, float, float] = (-20.0, -25.0, -30.0)
-    observer_poles: tuple[float, ...] = (-200.0, -220.0, -240.0, -260.0, -280.0, -300.0)
-    uio_rates: tuple[float, float, float] = (200.0, 200.0, 200.0)
-    svf_pole: float = 1000.0
-    estimator: EstimatorKind = "rls"
-    rls_forgetting: float = 0.8
-    lms_mu: float = 0.2
-    dopc_q_over_r: float = 3.0e4
-    dopc_mu: float = 0.05
-    pi_bandwidth: float = 20.0
-    pi_damping: float = 0.9
-
-
-def make_thesis_controller(
-    name: str, tc: TorqueConverterParams | None = None, config: ThesisConfig | None = None
-) -> Core:
-    """Build controller ``name`` on the thesis' own linear model (three inputs, all states measured)."""
-    model = thesis_form(tc)
-    cfg = config or ThesisConfig()
-    eye = np.eye(3)
-    if name == "ddobc":
-        return DDobcCore(model, eye, eye, list(cfg.feedback_poles), list(cfg.observer_poles), "pinv")
-    if name == "idobc":
-        return IDobcCore(
-            model,
-            eye,
-            eye,
-            list(cfg.feedback_poles),
-            list(cfg.uio_rates),
-            cfg.svf_pole,
-            cfg.estimator,
-            cfg.rls_forgetting,
-            cfg.lms_mu,
-            "pinv",
-        )
-    if name == "dopc":
-        return DopcCore(model, eye, cfg.dopc_q_over_r, cfg.dopc_mu)
-    if name == "pi":
-        return PiCore(model, eye, cfg.pi_bandwidth, cfg.pi_damping)
-    raise ConfigError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}")
