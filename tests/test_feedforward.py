@@ -1,0 +1,93 @@
+"""Engine-torque feed-forward (sign, units, graceful loss of the signal), integral action against a ramping
+load, and the margin rule every physical-form design is tuned by."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from tcc_tools.margins import KNOBS, design_bandwidth, margins
+from tcu.controllers.core import equilibrium_state
+from tcu.controllers.slip import CONTROLLERS, ControllerConfig, make_slip_controller
+from tcu.linear_model import physical_form
+
+RPM = math.pi / 30
+
+
+def _settled(name, cfg=None, torque=80.0):
+    ctrl = make_slip_controller(name, config=cfg or ControllerConfig(adaptation=False))
+    wp, wt = 1450 * RPM, 1410 * RPM
+    ctrl.reset(wp, wt, ctrl.stage.torque_to_pressure(60.0), torque)
+    for _ in range(2000):
+        ctrl.step(wp, wt, 40 * RPM, torque, 1e-3)
+    return ctrl, wp, wt
+
+
+@pytest.mark.parametrize("name", CONTROLLERS)
+def test_more_engine_torque_asks_for_more_clutch_torque_at_once(name):
+    """+30 N·m of ENGINE_TORQUE with unchanged speeds: within 20 ms the command rises by about the torque
+    the clutch must carry for it (N·m -> Pa through the clutch gain), before any speed has moved."""
+    ctrl, wp, wt = _settled(name)
+    p0 = ctrl.stage.pressure
+    for _ in range(20):
+        rec = ctrl.step(wp, wt, 40 * RPM, 110.0, 1e-3)
+    rise_nm = (rec.pressure - p0) * ctrl.stage.torque_per_pa
+    assert 15.0 < rise_nm < 45.0, rise_nm
+    off, wp, wt = _settled(name, ControllerConfig(adaptation=False, feedforward=False))
+    p0 = off.stage.pressure
+    for _ in range(20):
+        rec = off.step(wp, wt, 40 * RPM, 110.0, 1e-3)
+    assert abs(rec.pressure - p0) * off.stage.torque_per_pa < 1.0  # without it, nothing until the speeds move
+
+
+@pytest.mark.parametrize("name", CONTROLLERS)
+def test_an_invalid_torque_signal_holds_the_last_value(name):
+    ctrl, wp, wt = _settled(name)
+    p0 = ctrl.stage.pressure
+    for _ in range(50):
+        rec = ctrl.step(wp, wt, 40 * RPM, math.nan, 1e-3)
+    assert not rec.faults and abs(rec.pressure - p0) < 1e3  # no bump, no fault: estimation alone from here
+
+
+def _ramp_error(name, integral_pole, seconds=8.0):
+    """Linear model with the nominal actuator; from 2 s the road load ramps by 10 N·m/s (a slowly rising
+    grade: the speeds fall, and with them the converter's operating point).  Mean error of the last s."""
+    m = physical_form()
+    ctrl = make_slip_controller(name, config=ControllerConfig(adaptation=False, integral_pole=integral_pole))
+    x = equilibrium_state(m, np.array([1450 * RPM, 1410 * RPM]), np.zeros(1))
+    te = 80.0
+    ctrl.reset(x[0], x[1], ctrl.stage.torque_to_pressure(60.0), te)
+    p_act = ctrl.stage.pressure
+    a = math.exp(-1e-3 / 0.02)
+    errors = []
+    for k in range(round(seconds / 1e-3)):
+        load = te + 10.0 * max(0.0, k * 1e-3 - 2.0)
+        rec = ctrl.step(x[0], x[1], 40 * RPM, te, 1e-3)
+        p_act = a * p_act + (1 - a) * rec.pressure
+        x = x + 1e-3 * (m.A @ x + m.B[:, 0] * ctrl.stage.capacity(p_act) + m.e + m.G_w @ np.array([te, load]))
+        errors.append((x[0] - x[1]) / RPM - 40.0)
+    return float(np.mean(errors[-1000:]))
+
+
+@pytest.mark.parametrize("name", ["idobc", "ddobc"])
+def test_integral_action_leaves_no_steady_error_behind_a_ramping_load(name):
+    assert abs(_ramp_error(name, ControllerConfig().integral_pole)) < 0.3
+    assert _ramp_error(name, 0.0) > 2.0  # a constant-disturbance observer alone falls behind the ramp
+
+
+@pytest.mark.parametrize("name", sorted(KNOBS))
+def test_defaults_meet_the_margin_rule_and_are_the_fastest_that_do(name):
+    knob, _lo, _hi = KNOBS[name]
+    m = margins(name)
+    if name == "dopc":
+        assert m.gain_margin_db >= 5.9
+    else:
+        assert m.phase_margin_deg >= 44.5 and m.gain_margin_db >= 5.9
+    value, _ = design_bandwidth(name, iterations=7)
+    defaults = dataclasses.asdict(ControllerConfig())
+    (key, designed), = knob(value).items()
+    current = defaults[key]
+    current = -current[0] if isinstance(current, tuple) else current
+    designed = -designed[0] if isinstance(designed, tuple) else designed
+    assert current == pytest.approx(designed, rel=0.06)
