@@ -18,11 +18,12 @@ from collections.abc import Sequence
 
 import can
 
+from plant_emulator.events import parse_event
 from plant_emulator.faults import SPEED_FRAME_REMOVERS, fault_set
 from plant_emulator.scenario import BUILTIN, load_scenario
 from plant_emulator.service import EmulatorConfig, EmulatorCore
 from tcu.bus import check_log_path, open_bus, open_logger
-from tcu.cli import add_bus_options, add_run_options, run_node
+from tcu.cli import add_bus_options, add_run_options, run_node, secoc_setup
 from tcu.codec import Contract
 from tcu.errors import ConfigError, TccError
 from tcu.scheduler import deliver, send_all
@@ -53,6 +54,18 @@ def build_parser() -> argparse.ArgumentParser:
         "--faults",
         metavar="NAME",
         help="inject a named fault set (`tcc-study faults --list`) on top of the scenario's own faults",
+    )
+    p.add_argument(
+        "--disturbance",
+        action="append",
+        metavar="NAME[:k=v,...]",
+        help="a physical disturbance, repeatable (`tcc-study disturbances --list`), e.g. accessory:torque=12",
+    )
+    p.add_argument(
+        "--plant",
+        choices=("nominal", "kfactor"),
+        default="nominal",
+        help="nominal: the thesis converter (default); kfactor: a K-factor driveline the TCU model did not come from",
     )
     p.add_argument("--no-tester", action="store_true", help="do not play the tester (no slip requests)")
     p.add_argument("--no-truth", action="store_true", help="do not send the debug truth frames")
@@ -143,6 +156,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             if not math.isfinite(getattr(args, name)):
                 raise ConfigError(f"--{name.replace('_', '-')} must be a finite number")
         contract = Contract(args.dbc)
+        keys, fd_option = secoc_setup(args, contract)
         scenario = load_scenario(args.scenario, args.duration)
         faults = fault_set(args.faults).specs if args.faults else ()
         if args.mode == "lockstep":
@@ -161,11 +175,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             play_tester=not args.no_tester,
             send_truth=not args.no_truth,
             faults=faults,
+            disturbances=tuple(parse_event(d) for d in args.disturbance or ()),
+            plant=args.plant,
+            secoc_keys=keys,
         )
         emu = EmulatorCore(config, contract)
         if args.log:
             check_log_path(args.log)
-        bus = open_bus(args.interface, args.channel, args.bitrate)
+        bus = open_bus(args.interface, args.channel, args.bitrate, **fd_option)
         if args.mode == "lockstep":
             # simulated time, written from the stated start epoch (tcu.bus.SIM_START_EPOCH)
             listeners: list[can.Listener] = [open_logger(args.log, simulated=True)] if args.log else []

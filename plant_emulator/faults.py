@@ -13,7 +13,12 @@ frames, optionally of the CAN_ERR_BUSOFF class), ``delay`` (speed frames late by
 reordered), ``stale`` (speed values frozen behind a valid counter and CRC), ``dropout`` (a speed signal
 reads 0 in valid frames), ``glitch`` (one frame reads double pump speed every ``every`` s),
 ``frozen_counter`` (the speed frames' alive counter stops, CRC valid), ``forge_sensor`` (a foreign
-node's SPEED_SENSORS frames with a correct CRC and its own counter).
+node's SPEED_SENSORS frames with a correct CRC and its own counter), ``forge_ramp`` (a foreign node copies
+each speed frame just before the genuine one, keeps its counter, recomputes the CRC and ramps the turbine
+speed down by ``rpm`` over ``ramp`` s; it cannot compute a SecOC MAC and copies the genuine trailer),
+``flood_inputs`` (``per_ms`` well-formed frames per ms on the TCU's receive IDs: genuine values, random
+counters, correct CRC, random SecOC trailer), ``bad_after`` (a copy with a broken CRC right after each
+genuine frame of ``message``).
 
 Sensor kinds (the reluctor model, see :mod:`plant_emulator.reluctor`; ``sensor`` is ``pump`` or
 ``turbine``): ``missing_teeth`` (``teeth``: indices of broken teeth), ``sensor_open`` (no edges: the
@@ -33,7 +38,7 @@ from typing import Any
 import can
 
 from plant_emulator.reluctor import ReluctorSensor
-from tcu.codec import Contract, Transmitter
+from tcu.codec import Contract, Transmitter, e2e_p01_crc
 from tcu.errors import ConfigError
 
 
@@ -117,6 +122,23 @@ FAULT_SETS: dict[str, FaultSet] = {
         ({"kind": "error_frames", "start": 6.0, "end": 6.2, "count": 1, "every": 0.005, "class": 0x40},),
         failsafe_expected=True,
     ),
+    "forge-ramp": FaultSet(
+        "a foreign node overwrites each speed frame (its counter kept, CRC recomputed) and ramps the turbine "
+        "speed down 100 RPM over 0.5 s, from 5 s to 8 s",
+        ({"kind": "forge_ramp", "start": 5.0, "end": 8.0, "rpm": 100.0, "ramp": 0.5},),
+    ),
+    "flood-inputs": FaultSet(
+        "5 well-formed frames per ms with random counters on SPEED_SENSORS, ENGINE_TORQUE and TESTER_REQUEST, "
+        "5 s to 7 s",
+        ({"kind": "flood_inputs", "start": 5.0, "end": 7.0, "per_ms": 5},),
+    ),
+    "bad-after-good": FaultSet(
+        "a TESTER_REQUEST and a SPEED_SENSORS copy with a broken CRC after each genuine one, from 0 s",
+        (
+            {"kind": "bad_after", "message": "TESTER_REQUEST"},
+            {"kind": "bad_after", "message": "SPEED_SENSORS"},
+        ),
+    ),
     "error-frames": FaultSet(
         "a burst of 20 error frames at 6.0 s (bus trouble)",
         ({"kind": "error_frames", "start": 6.0, "count": 20},),
@@ -144,6 +166,9 @@ FRAME_KINDS = frozenset(
         "glitch",
         "frozen_counter",
         "forge_sensor",
+        "forge_ramp",
+        "flood_inputs",
+        "bad_after",
     }
 )
 """Faults injected into the emulator's frames (:class:`Injector`)."""
@@ -251,6 +276,7 @@ class Injector:
         self._held: list[tuple[float, int, can.Message]] = []
         self._frozen: dict[str, float] | None = None
         self._frozen_counter: int | None = None
+        self._last_input: dict[int, can.Message] = {}
         self._speed_tx = Transmitter(self.contract, ["SPEED_SENSORS"])
         self._forger = Transmitter(self.contract, ["SPEED_SENSORS"])
         self._forger._counters["SPEED_SENSORS"] = self.rng.randrange(15)
@@ -336,6 +362,36 @@ class Injector:
                 values.update(PumpSpeedValid=1.0, TurbineSpeedValid=1.0)
                 out.append(self._forger.frame("SPEED_SENSORS", values, now))
                 self.injected["forge_sensor"] += 1
+            elif kind == "forge_ramp":
+                # arrives first with the genuine counter, so the genuine frame is then REPEATED
+                ramp = max(float(s.get("ramp", 0.5)), 1e-3)
+                drop = float(s.get("rpm", 100.0)) * min(1.0, (now - float(s.get("start", 0.0))) / ramp)
+                for m in frames:
+                    if m.arbitration_id == self.speed_id:
+                        out.append(self._forged_copy(m, {"TurbineSpeed": -drop}))
+                        self.injected["forge_ramp"] += 1
+            elif kind == "flood_inputs":
+                latest = {m.arbitration_id: m for m in frames if m.arbitration_id in self.tcu_inputs}
+                latest.update((fid, m) for fid, m in self._last_input.items() if fid not in latest)
+                self._last_input.update(latest)
+                for _ in range(int(s.get("per_ms", 5))):
+                    for m in latest.values():
+                        out.append(self._forged_copy(m, {}, counter=self.rng.randrange(15)))
+                        self.injected["flood_inputs"] += 1
+            elif kind == "bad_after":
+                fid = self.contract.spec(str(s.get("message", "TESTER_REQUEST"))).frame_id
+                bad = []
+                for m in frames:
+                    if m.arbitration_id == fid:
+                        data = bytearray(m.data)
+                        data[0] ^= 0x5A
+                        bad.append(
+                            can.Message(
+                                arbitration_id=fid, data=data, is_extended_id=False, is_fd=m.is_fd, dlc=len(data)
+                            )
+                        )
+                        self.injected["bad_after"] += 1
+                frames = [*frames, *bad]
             elif kind == "forge_command" and now >= self._next.get(i, 0.0):
                 self._next[i] = now + float(s.get("every", 0.01))
                 spec = self.contract.spec("TCC_COMMAND")
@@ -380,6 +436,34 @@ class Injector:
                     )
                 self.injected["error_frames"] += int(s.get("count", 20))
         return out + frames
+
+    def _forged_copy(self, m: can.Message, offsets: dict[str, float], counter: int | None = None) -> can.Message:
+        """A copy of ``m`` with signal offsets (physical units), its own or the given counter and a correct
+        CRC -- what a node without the SecOC key can make: the trailer after the DBC payload is the genuine
+        one (``forge_ramp``) or random (a counter of its own)."""
+        spec = self.contract.by_id[m.arbitration_id]
+        payload = bytearray(m.data[: spec.length])
+        values = spec.decode(payload)
+        for name, delta in offsets.items():
+            lo, hi = spec.ranges[name]
+            values[name] = min(max(values[name] + delta, lo), hi)
+        if counter is not None and spec.counter_signal is not None:
+            values[spec.counter_signal] = counter
+        raw = bytearray(spec.encode(values))
+        if spec.data_id is not None:
+            raw[0] = e2e_p01_crc(spec.data_id, raw)
+        trailer = bytes(m.data[spec.length :])
+        if trailer and counter is not None:
+            trailer = bytes(self.rng.randrange(256) for _ in trailer)
+        data = bytes(raw) + trailer
+        return can.Message(
+            arbitration_id=m.arbitration_id,
+            data=data,
+            is_extended_id=False,
+            is_fd=m.is_fd,
+            dlc=len(data),
+            timestamp=m.timestamp,
+        )
 
     def _rewrite(self, kind: str, s: dict[str, Any], i: int, m: can.Message, now: float) -> can.Message:
         """Re-encode a speed frame with a valid CRC but wrong content (or, ``frozen_counter``, a counter

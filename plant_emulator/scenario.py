@@ -113,21 +113,36 @@ class Scenario:
         if any(not 0 <= v <= 500 for _t, v, _k in target.points):
             raise ScenarioError(f"{source}: slip_target values must be within 0..500 RPM")
         torque = raw.get("engine_torque")
+        torque_profile = None if torque is None else Profile.parse(torque, f"{source}: engine_torque")
+        lo, hi = ENGINE_TORQUE_RANGE
+        if torque_profile is not None and any(not lo <= v <= hi for _t, v, _k in torque_profile.points):
+            raise ScenarioError(f"{source}: engine_torque values must be within {lo:.0f}..{hi:.0f} N·m")
+        control = Profile.parse(raw["slip_control"], f"{source}: slip_control")
+        if any(v not in (0.0, 1.0) for _t, v, _k in control.points):
+            raise ScenarioError(f"{source}: slip_control values must be true/false (or 0/1)")
+        for name, prof in (("slip_target", target), ("slip_control", control), ("engine_torque", torque_profile)):
+            if prof is not None and any(not 0.0 <= t <= duration for t, _v, _k in prof.points):
+                raise ScenarioError(f"{source}: {name} times must be within 0..duration ({duration} s)")
         faults = raw.get("faults", [])
         if not isinstance(faults, list) or not all(isinstance(f, dict) for f in faults):
             raise ScenarioError(f"{source}: 'faults' must be a list of objects")
         vals = {}
         for key, default in (("initial_pump_rpm", 1500.0), ("initial_slip_rpm", 300.0)):
             v = raw.get(key, default)
-            if not (isinstance(v, (int, float)) and math.isfinite(v)):
+            if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)):
                 raise ScenarioError(f"{source}: {key} must be a finite number")
             vals[key] = float(v)
+        p_lo, p_hi = INITIAL_PUMP_RANGE
+        if not p_lo <= vals["initial_pump_rpm"] <= p_hi:
+            raise ScenarioError(f"{source}: initial_pump_rpm must be within {p_lo:.0f}..{p_hi:.0f} RPM")
+        if not 0.0 < vals["initial_slip_rpm"] < vals["initial_pump_rpm"]:
+            raise ScenarioError(f"{source}: initial_slip_rpm must be above 0 and below initial_pump_rpm")
         return cls(
             name=str(raw.get("name", source)),
             duration=duration,
             slip_target=target,
-            slip_control=Profile.parse(raw["slip_control"], f"{source}: slip_control"),
-            engine_torque=None if torque is None else Profile.parse(torque, f"{source}: engine_torque"),
+            slip_control=control,
+            engine_torque=torque_profile,
             faults=tuple(faults),
             disturbances=events_from_json(raw.get("disturbances"), source),
             **vals,
@@ -135,6 +150,14 @@ class Scenario:
 
 
 BUILTIN = ("thesis", "cruise", "step", "tipout", "hold")
+
+ENGINE_TORQUE_RANGE = (-300.0, 800.0)
+"""N·m: an engine's mean torque in a scenario, from overrun drag to well above a passenger-car peak (the
+engine model accepts far less than the ENGINE_TORQUE signal's range)."""
+INITIAL_PUMP_RANGE = (300.0, 6000.0)
+"""RPM: the plants' accepted initial pump speeds."""
+MAX_SCENARIO_BYTES = 1_000_000
+"""A scenario file is a few kB; anything larger is not one (and is not read into memory whole)."""
 
 
 def load_scenario(name_or_path: str, duration: float | None = None) -> Scenario:
@@ -147,14 +170,23 @@ def load_scenario(name_or_path: str, duration: float | None = None) -> Scenario:
         if not path.is_file():
             raise ScenarioError(f"scenario {name_or_path!r} is neither a built-in ({', '.join(BUILTIN)}) nor a file")
         try:
-            text = path.read_text()
+            with path.open("rb") as fh:
+                blob = fh.read(MAX_SCENARIO_BYTES + 1)
         except OSError as exc:
-            raise ScenarioError(f"cannot read scenario {path}: {exc}") from exc
+            raise ScenarioError(f"cannot read scenario {path}: {exc.strerror or exc}") from None
+        if len(blob) > MAX_SCENARIO_BYTES:
+            raise ScenarioError(f"scenario {path}: larger than {MAX_SCENARIO_BYTES} bytes, not a scenario file")
+        try:
+            text = blob.decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise ScenarioError(f"scenario {path}: not a UTF-8 text (JSON) file (byte {exc.start})") from None
         source = str(path)
     try:
         raw = json.loads(text)
     except json.JSONDecodeError as exc:
-        raise ScenarioError(f"scenario {source}: invalid JSON at line {exc.lineno}: {exc.msg}") from exc
+        raise ScenarioError(f"scenario {source}: invalid JSON at line {exc.lineno}: {exc.msg}") from None
+    except RecursionError:
+        raise ScenarioError(f"scenario {source}: JSON nested too deeply") from None
     sc = Scenario.from_dict(raw, source)
     if duration is not None:
         if not (math.isfinite(duration) and duration > 0):

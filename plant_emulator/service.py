@@ -26,6 +26,7 @@ from plant_emulator.scenario import Scenario, load_scenario
 from tcu.codec import Classification, Contract, Receiver, Transmitter
 from tcu.errors import ConfigError
 from tcu.params import NominalModel
+from tcu.secoc import KeyRing
 from tcu.units import PA_PER_KPA, RPM_PER_RAD_S, rpm_to_rad_s
 
 PLANTS = ("nominal", "kfactor")
@@ -49,6 +50,8 @@ class EmulatorConfig:
     """Physical disturbances applied in addition to the scenario's (``--disturbance``)."""
     ecm_lag: float = ECM_LAG
     """s, lag of the ECM's torque model behind the engine's actual mean torque (ENGINE_TORQUE)."""
+    secoc_keys: KeyRing | None = field(default=None, repr=False)
+    """SecOC keys (``--secoc-keys FILE``): authenticate the frames the DBC marks; None: E2E only."""
     plant: str = "nominal"
     """``nominal``: the thesis' converter (2.6)-(2.9) from the (perturbed) nominal parameters;
     ``kfactor``: a quasi-static K-factor driveline the TCU's model did not come from."""
@@ -112,9 +115,10 @@ class EmulatorCore:
         self.config = config
         self.contract = contract
         self.plant = config.make_plant()
-        self.rx = Receiver(contract, "ECM")
-        self.tx = Transmitter(contract, ("SPEED_SENSORS", "ENGINE_TORQUE"))
-        self.tester_tx = Transmitter(contract, ("TESTER_REQUEST",))
+        keys = config.secoc_keys
+        self.rx = Receiver(contract, "ECM", keys=keys)
+        self.tx = Transmitter(contract, ("SPEED_SENSORS", "ENGINE_TORQUE"), keys)
+        self.tester_tx = Transmitter(contract, ("TESTER_REQUEST",), keys)
         self.debug_tx = Transmitter(contract, ("PLANT_TRUTH_SPEEDS", "PLANT_TRUTH_TORQUES"))
         self._command = self.rx.state("TCC_COMMAND")
         spec = contract.spec

@@ -56,6 +56,10 @@ class RunSpec:
     """The emulated driveline: ``nominal`` or ``kfactor``."""
     calibration: Calibration | None = None
     """The TCU's stored clutch calibration to start from (None: nominal)."""
+    uds: bool = False
+    """Command slip control over UDS (RoutineControl / WriteDataByIdentifier from a scripted tester,
+    :class:`tcu.uds.ScenarioTester`) instead of TESTER_REQUEST; the emulator's TESTER_REQUEST frames stay
+    on the bus as the scenario's reference for the metrics, and the TCU drops them."""
 
     def __post_init__(self) -> None:
         for name in ("level_pct", "mismatch_pct", "torque_signal_error_pct"):
@@ -118,9 +122,18 @@ def run_closed_loop(
     """Run ``spec`` to the end of its scenario; return the metric set (and the recorded arrays)."""
     contract = contract or Contract()
     tcu, emu = build_nodes(spec, contract)
+    node: Any = tcu
+    tester = None
+    if spec.uds:
+        from tcu.uds import DiagnosticTcu, ScenarioTester, UdsConfig
+
+        node = DiagnosticTcu(tcu, UdsConfig(ignore_tester_request=True))
+        tester = ScenarioTester(contract, emu.config.scenario.slip_control, emu.config.scenario.slip_target)
     channel = f"tcc-run-{os.getpid()}-{next(_run_ids)}"
     buses = [can.Bus(interface="virtual", channel=channel, preserve_timestamps=True) for _ in range(2)]
     tcu_bus, emu_bus = buses
+    if tester is not None:  # no can_filters: python-can's recv(timeout=0) returns None at the first filtered frame
+        buses.append(can.Bus(interface="virtual", channel=channel, preserve_timestamps=True))
     recorder = Recorder(contract)
     writer = open_logger(trace, simulated=True) if trace is not None else None
     # every frame that reaches the bus passes through send_all's listeners: record it there (a third
@@ -142,11 +155,14 @@ def run_closed_loop(
                 n_ticks = k
                 break
             send_all(emu_bus, emu, frames, now, listeners)
-            deliver(tcu_bus, tcu, now, timestamp=now)
+            if tester is not None:
+                deliver(buses[2], tester, now, timestamp=now)
+                send_all(buses[2], tester, tester.tick(now), now, listeners)
+            deliver(tcu_bus, node, now, timestamp=now)
             t0 = time.perf_counter()
-            out = tcu.tick(now)
+            out = node.tick(now)
             stats.add(time.perf_counter() - t0)
-            send_all(tcu_bus, tcu, out, now, listeners)
+            send_all(tcu_bus, node, out, now, listeners)
         final = tcu.shutdown_frames(n_ticks * period)
         send_all(tcu_bus, tcu, final, n_ticks * period, listeners)
     finally:
@@ -193,6 +209,8 @@ def run_closed_loop(
         metrics["frames_received_by_tcu"] = sum(tcu.rx.counts.values())
         metrics["implausible_samples"] = tcu.counters.implausible_samples
     metrics["rejected_frames"] = {c.name: n for c, n in tcu.rx.counts.items() if c.rejected and n}
+    if tester is not None:
+        metrics["uds"] = tester.summary()
     return RunResult(metrics, data, tcu if keep_nodes else None, emu if keep_nodes else None)
 
 

@@ -4,6 +4,8 @@
     tcc-study sweep [--controllers ...] [--disturbances ...] [--conditions ...] [--seeds N] --out DIR
     tcc-study levels [--levels ...] [--plants thesis,nonlinear] --out DIR   (the thesis' abstract level)
     tcc-study disturbances --list
+    tcc-study margins [--design]
+    tcc-study thesis [--quick] [--variant printed|tuned|both]
     tcc-study faults --list
 
 ``run`` is the TCU and the plant emulator on python-can's virtual bus in lockstep (the same service
@@ -47,17 +49,11 @@ def _check_output(path: str | None, what: str, suffixes: tuple[str, ...] | None 
 
 def cmd_run(args: argparse.Namespace) -> int:
     from tcc_tools.runner import RunSpec, run_closed_loop
-    from tcu.controllers.adaptation import Calibration
-    from tcu.controllers.slip import make_slip_controller
+    from tcu.cli import load_calibration
 
     _check_output(args.plot, "--plot", (".png", ".pdf", ".svg"))
     _check_output(args.trace, "--trace")
-    _check_output(args.calibration, "--calibration")
-    calibration = None
-    if args.calibration:
-        stage = make_slip_controller(args.controller).stage
-        nominal = Calibration(stage.nominal_gain, stage.nominal_stroke)
-        calibration = Calibration.load(args.calibration, nominal, (0.5, 1.6))
+    calibration = load_calibration(args.calibration, args.controller)
     spec = RunSpec(
         controller=args.controller,
         level_pct=args.level,
@@ -71,6 +67,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         disturbances=tuple(args.disturbance or ()),
         plant=args.plant,
         calibration=calibration,
+        uds=args.uds,
     )
     result = run_closed_loop(spec, trace=args.trace, keep_nodes=True)
     m = result.metrics
@@ -111,6 +108,9 @@ def cmd_run(args: argparse.Namespace) -> int:
             )
         if m.get("rejected_frames"):
             print(f"  rejected frames      {m['rejected_frames']}")
+        if m.get("uds"):
+            u = m["uds"]
+            print(f"  uds session          {u['requests']} requests, {u['positive']} positive, {u['negative']} neg.")
         if args.trace:
             print(f"  trace                {args.trace}")
         if args.plot:
@@ -134,11 +134,17 @@ def _names(text: str) -> tuple[str, ...]:
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     from tcc_tools.physical_study import StudySpec, run_study
+    from tcu.controllers.registry import resolve
 
     controllers = _names(args.controllers)
-    bad = [c for c in controllers if c not in CONTROLLERS]
-    if bad or not controllers:
-        raise ConfigError(f"--controllers: unknown {bad}; choose from {', '.join(CONTROLLERS)}")
+    if not controllers:
+        raise ConfigError(f"--controllers: none given; choose from {', '.join(CONTROLLERS)}")
+    for c in controllers:  # built-ins, registered plug-ins and MODULE:CLASS; one-line error otherwise
+        if c not in CONTROLLERS:
+            try:
+                resolve(c)
+            except ConfigError as exc:
+                raise ConfigError(f"--controllers: {exc}") from None
     spec = StudySpec(
         controllers=controllers,
         disturbances=_names(args.disturbances),
@@ -149,6 +155,26 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     command = "tcc-study sweep " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["sweep"] else None
     rows = run_study(spec, args.out, workers=args.workers, progress=not args.no_progress, command=command)
     print(f"tcc-study: {len(rows)} runs -> {args.out}/results.csv, table.md, event_*.png")
+    return 0
+
+
+def cmd_margins(args: argparse.Namespace) -> int:
+    from tcc_tools.margins import GM_TARGET, KNOBS, PM_RULE, PM_TARGET, design_bandwidth, margins
+
+    print("controller  crossover rad/s  phase margin deg  gain margin dB   (nominal model + actuator + driveline)")
+    for name in CONTROLLERS:
+        m = margins(name)
+        print(f"{name:<11} {m.crossover_rad_s:>15.1f} {m.phase_margin_deg:>17.1f} {m.gain_margin_db:>14.1f}")
+    if args.design:
+        print(f"design rule: the fastest loop with >= {GM_TARGET:g} dB and >= {PM_TARGET:g} deg (DA-DOPC: gain only)")
+        for design in KNOBS:
+            value, m = design_bandwidth(design)
+            knob = ", ".join(f"{k} = {v}" for k, v in KNOBS[design][0](round(value, 2)).items())
+            pm = PM_RULE.get(design, PM_TARGET)
+            print(
+                f"  {design:<6} {knob}: crossover {m.crossover_rad_s:.1f} rad/s, PM {m.phase_margin_deg:.1f} deg "
+                f"(rule {pm:g}), GM {m.gain_margin_db:.1f} dB"
+            )
     return 0
 
 
@@ -221,7 +247,12 @@ def build_parser() -> argparse.ArgumentParser:
     add_version_option(p)
     sub = p.add_subparsers(dest="command", required=True)
     r = sub.add_parser("run", help="one closed-loop run on the virtual bus, lockstep")
-    r.add_argument("--controller", choices=CONTROLLERS, default="idobc", help="default: idobc")
+    r.add_argument(
+        "--controller",
+        default="idobc",
+        metavar="NAME",
+        help=f"{', '.join(CONTROLLERS)} (default idobc), a registered plug-in or MODULE:CLASS",
+    )
     r.add_argument("--level", type=float, default=0.0, metavar="PCT", help="thesis disturbance, %% of state RPM")
     r.add_argument("--seed", type=int, default=0, help="seeds the disturbance, sensor noise and mismatch")
     r.add_argument("--duration", type=float, help="seconds (default: the scenario's)")
@@ -256,6 +287,12 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--trace", metavar="FILE", help="write every frame (.log = candump -L, .asc, .blf, ...)")
     r.add_argument("--plot", metavar="PNG", help="write a figure of the run")
     r.add_argument("--json", action="store_true", help="print the metric set as one JSON object")
+    r.add_argument(
+        "--uds",
+        action="store_true",
+        help="command slip control over UDS (extended session, RoutineControl 0x0301, WriteDataByIdentifier "
+        "0x0102) instead of TESTER_REQUEST",
+    )
     r.set_defaults(func=cmd_run)
     from tcc_tools.physical_study import CONDITIONS, STUDY_SET
 
@@ -269,6 +306,9 @@ def build_parser() -> argparse.ArgumentParser:
     ps.add_argument("--no-progress", action="store_true", help="no progress bar")
     ps.add_argument("--out", required=True, metavar="DIR", help="results.csv, table.md, figures")
     ps.set_defaults(func=cmd_sweep)
+    mg = sub.add_parser("margins", help="each controller's loop bandwidth and margins on the nominal model")
+    mg.add_argument("--design", action="store_true", help="re-run the design rule the defaults come from")
+    mg.set_defaults(func=cmd_margins)
     d = sub.add_parser("disturbances", help="list the physical disturbances with units and ranges")
     d.add_argument("--list", action="store_true", help="the default; kept for the documented spelling")
     d.set_defaults(func=cmd_disturbances)

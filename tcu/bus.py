@@ -44,6 +44,11 @@ def open_bus(
         )
     if options.get("interface") in (None, "virtual"):
         options.setdefault("preserve_timestamps", True)
+    if options.get("interface") != "socketcan":
+        # only SocketCAN filters in the kernel; python-can filters every other interface in recv(), whose
+        # timeout=0 poll returns None at the first frame filtered out, so a node draining its queue with
+        # it would fall behind a flood -- the Receiver classifies and drops unknown IDs itself instead
+        options.pop("can_filters", None)
     if options.get("interface") == "socketcan":
         if not options.get("channel"):
             raise ConfigError("--channel is required with the socketcan interface (e.g. vcan0 or can0)")

@@ -15,13 +15,15 @@ import math
 import signal
 import sys
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 import can
 
 from tcu.bus import check_log_path, open_bus, open_logger
 from tcu.codec import Contract
-from tcu.controllers.slip import CONTROLLERS
+from tcu.controllers.adaptation import Calibration
+from tcu.controllers.slip import CONTROLLERS, make_slip_controller
 from tcu.errors import ConfigError, TccError
 from tcu.faults import FAILSAFE_CAUSES, Fault
 from tcu.scheduler import LockstepScheduler, RealtimeScheduler, send_all
@@ -85,6 +87,9 @@ class WatchedTcu:
 
     def report_overruns(self, missed: int) -> None:
         self.core.report_overruns(missed)
+
+    def set_frame_epoch(self, epoch0: float) -> None:
+        self.core.set_frame_epoch(epoch0)
 
     def tick(self, now: float) -> list[can.Message]:
         core = self.core
@@ -151,19 +156,55 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
         ".asc, .blf, .trc, .csv: any format python-can writes)",
     )
     p.add_argument("-v", "--verbose", action="store_true", help="print each state change (time, cause) and a summary")
+    p.add_argument(
+        "--secoc-keys",
+        metavar="FILE",
+        help="SecOC: authenticate the messages the DBC marks (SecOCKeyId) with the AES-128 keys in FILE "
+        "('KEY_ID HEX' per line; never logged); the 12-byte SPEED_SENSORS then needs a CAN FD bus",
+    )
     add_version_option(p)
+
+
+def secoc_setup(args: argparse.Namespace, contract: Contract) -> tuple[Any, dict[str, Any]]:
+    """``(keys, bus options)`` for ``--secoc-keys``: the key ring (None without the option) and ``fd=True``
+    when an authenticated frame is longer than 8 bytes."""
+    path = getattr(args, "secoc_keys", None)
+    if not path:
+        return None, {}
+    from tcu.secoc import load_keys
+
+    keys = load_keys(path)
+    contract.check_keys(keys)
+    return keys, ({"fd": True} if contract.secoc_needs_fd() else {})
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="tcu", description=__doc__.split("\n\n")[0])
     add_bus_options(p)
-    p.add_argument("--controller", choices=CONTROLLERS, default="idobc", help="slip controller (default idobc)")
+    p.add_argument(
+        "--controller",
+        default="idobc",
+        metavar="NAME",
+        help=f"slip controller: {', '.join(CONTROLLERS)} (default idobc), a plug-in registered in the entry-point "
+        "group tcc_hil.controllers, or MODULE:CLASS (tcu.controllers.registry)",
+    )
     p.add_argument("--dbc", help="CAN database (default: the packaged dbc/tcc.dbc)")
     p.add_argument("--slip-target", type=float, metavar="RPM", help="fixed slip target, overrides the tester's")
     p.add_argument(
         "--no-tester",
         action="store_true",
         help="enable slip control without a tester request (uses --slip-target, default 50 RPM)",
+    )
+    p.add_argument(
+        "--calibration",
+        metavar="FILE",
+        help="clutch calibration JSON: read at start if it exists, written with what was learned at the stop",
+    )
+    p.add_argument(
+        "--uds",
+        action="store_true",
+        help="serve UDS (ISO 14229) diagnostics over ISO-TP on UDS_REQUEST 0x7E1 / UDS_RESPONSE 0x7E9 "
+        "(sessions, DIDs, DTCs, slip-control routine: docs/contract.md section 7)",
     )
     add_run_options(p)
     return p
@@ -225,6 +266,19 @@ def run_node(
     return 0
 
 
+def load_calibration(path: str | None, controller: str) -> Calibration | None:
+    """The stored clutch calibration at ``path`` (None without a path or file); refuses a folder that
+    does not exist, before the run, so the learned values are not lost at the stop."""
+    if path is None:
+        return None
+    p = Path(path)
+    if not p.parent.is_dir():
+        raise ConfigError(f"--calibration {path}: folder {p.parent} does not exist")
+    stage = make_slip_controller(controller).stage
+    nominal = Calibration(stage.nominal_gain, stage.nominal_stroke)
+    return Calibration.load(p, nominal, (0.5, 1.6)) if p.exists() else None
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging(args.verbose)
@@ -234,15 +288,20 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
             raise ConfigError(f"--duration must be a positive number of seconds, got {args.duration}")
         contract = Contract(args.dbc)
+        keys, fd_option = secoc_setup(args, contract)
+        calibration = load_calibration(args.calibration, args.controller)
         config = TcuConfig(
             controller=args.controller,
             slip_target=None if args.slip_target is None else args.slip_target * RAD_S_PER_RPM,
             always_enabled=args.no_tester,
+            secoc_keys=keys,
+            calibration=calibration,
         )
         core = TcuCore(config, contract)
         if args.log:
             check_log_path(args.log)
-        bus = open_bus(args.interface, args.channel, args.bitrate)
+        # acceptance filter from the DBC: kernel-side on SocketCAN, so a flood on other IDs costs no tick time
+        bus = open_bus(args.interface, args.channel, args.bitrate, can_filters=contract.can_filters("TCU"), **fd_option)
 
         def summary() -> str:
             c = core.counters
@@ -255,17 +314,25 @@ def main(argv: Sequence[str] | None = None) -> int:
             )
 
         watched = WatchedTcu(core, warn_virtual=args.mode == "realtime" and type(bus).__name__ == "VirtualBus")
-        return run_node(
+        node: Any = watched if args.verbose or watched.warn_virtual else core
+        if args.uds:  # the UDS server around the core: UDS_REQUEST frames to it, the rest to the node
+            from tcu.uds import DiagnosticTcu, UdsConfig
+
+            node = DiagnosticTcu(core, UdsConfig(software_version=package_version()), inner=node)
+        status = run_node(
             "tcu",
             args,
             bus,
-            watched if args.verbose or watched.warn_virtual else core,
+            node,
             contract.spec("SPEED_SENSORS").frame_id,
             core.shutdown_frames,
             summary,
             # in lockstep, a status frame every 0.2 s tells a waiting emulator that the TCU is listening
             announce=lambda now: [core.status_frame(now)],
         )
+        if args.calibration:
+            core.calibration.save(args.calibration)
+        return status
     except TccError as exc:
         print(f"tcu: error: {exc}", file=sys.stderr)
         return 2

@@ -15,14 +15,24 @@ E2E protected when the DBC gives it an ``E2EDataId`` attribute; the codec then r
 ``*_CRC`` at bits 0..7 and ``*_Counter`` at bits 8..11 (checked at load).
 
 Receive side: :meth:`Receiver.receive` classifies every frame, never raises, takes the timestamp from the
-caller and keeps per-message validity with a timeout of ``E2ETimeoutCycles x GenMsgCycleTime`` and
-hysteresis (``invalid_after`` bad frames in a row -> invalid, ``valid_after`` good frames -> valid).
+caller and keeps per-message validity over a window of ``E2ETimeoutCycles x GenMsgCycleTime``: valid once
+``valid_after`` frames were accepted within one window, invalid when none was for a whole window.  Rejected
+frames are counted but do not count against the message: anyone on the bus can send a bad frame on any ID,
+and a bad frame after each good one must not starve the genuine sender.  Instead, more rejected frames on
+an ID within a window than its sender can send (``flood_factor`` x the cycles of the window) flag a flood
+on that ID.  Optionally (a time base set by the real-time scheduler), frames older than their timeout when
+they reach the receiver -- queued during a stall -- are STALE.
+
+SecOC (``tcu.secoc``): a message whose DBC ``SecOCKeyId`` is set carries freshness and a truncated CMAC
+after its payload when the nodes are given keys; the frame is then ``SecOCFrameLength`` bytes long, CAN
+FD above 8 bytes.  Without keys the DBC payload travels as before.
 """
 
 from __future__ import annotations
 
 import enum
 import math
+from collections import deque
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from importlib import resources
@@ -35,7 +45,8 @@ import cantools.database
 from e2e import crc as e2e_crc
 from e2e import p01
 
-from tcu.errors import DbcError
+from tcu import secoc as secoc_mod
+from tcu.errors import ConfigError, DbcError
 
 COUNTER_MODULO = 15  # Profile 1 alive counter runs 0..14
 
@@ -76,6 +87,12 @@ class Classification(enum.IntEnum):
     """A frame carrying one of this node's own transmit IDs: somebody else sends it (forgery)."""
     NOT_SUBSCRIBED = 11
     """Known in the DBC but not addressed to this node (e.g. debug truth at the TCU): ignored, valid."""
+    STALE = 12
+    """Older than its receive timeout when it reached the receiver (queued during a stall)."""
+    WRONG_MAC = 13
+    """SecOC: the MAC does not verify with any freshness value above the last accepted (forged or replayed)."""
+    WRONG_FORMAT = 14
+    """CAN FD frame where the contract has a classic one, or the reverse."""
 
     @property
     def accepted(self) -> bool:
@@ -161,6 +178,10 @@ class MessageSpec:
     ranges: dict[str, tuple[float, float]]
     start_values: dict[str, float]
     layout: PackedLayout | None = None
+    secoc_key_id: int | None = None
+    """SecOC key ID (DBC ``SecOCKeyId``); None: the message is never authenticated."""
+    secoc_length: int = 0
+    """Bytes of the authenticated frame (DBC ``SecOCFrameLength``); CAN FD when above 8."""
 
     def encode(self, values: dict[str, float]) -> bytes:
         """Physical values (every signal given) -> payload; raises on values that do not fit."""
@@ -220,10 +241,16 @@ class Contract:
 
     @staticmethod
     def _spec(m: Any) -> MessageSpec:
-        if not m.cycle_time:
-            raise DbcError(f"message {m.name} has no GenMsgCycleTime")
+        # A spontaneous message (GenMsgSendType "spontaneous": sent on an event, e.g. the UDS request and
+        # response) has no cycle: its spec carries cycle_time 0.0 and it takes no part in the bus load or in
+        # receive timeouts.  It cannot be E2E protected, since the receive timeout needs a cycle time.
+        spontaneous = m.send_type == "spontaneous"
+        if not m.cycle_time and not spontaneous:
+            raise DbcError(f"message {m.name} has no GenMsgCycleTime (only a spontaneous message may have none)")
         data_id = _attr(m, "E2EDataId")
         data_id = int(data_id) if data_id else None
+        if spontaneous and data_id is not None:
+            raise DbcError(f"spontaneous message {m.name} cannot be E2E protected: its receive timeout needs a cycle")
         crc_sig = next((s.name for s in m.signals if s.name.endswith("_CRC")), None)
         ctr_sig = next((s.name for s in m.signals if s.name.endswith("_Counter")), None)
         if data_id is not None:
@@ -247,12 +274,25 @@ class Contract:
                 f"message {m.name}: E2ETimeoutCycles must be at least 1 (the receive timeout is E2ETimeoutCycles x "
                 f"GenMsgCycleTime), got {cycles}"
             )
+        key_id = _attr(m, "SecOCKeyId")
+        key_id = int(key_id) if key_id else None
+        sec_len = 0
+        if key_id is not None:
+            sec_len = int(_attr(m, "SecOCFrameLength") or 0)
+            need = secoc_mod.frame_length(m.length)
+            if data_id is None:
+                raise DbcError(f"SecOC message {m.name} needs an E2EDataId (the MAC covers the data ID)")
+            if sec_len != need:
+                raise DbcError(
+                    f"SecOC message {m.name}: SecOCFrameLength must be {need} ({m.length} payload + "
+                    f"{secoc_mod.TRAILER} freshness/MAC bytes, rounded up to a CAN FD length), got {sec_len}"
+                )
         return MessageSpec(
             message=m,
             frame_id=m.frame_id,
             name=m.name,
             length=m.length,
-            cycle_time=m.cycle_time / 1000.0,
+            cycle_time=(m.cycle_time or 0) / 1000.0,
             data_id=data_id,
             crc_signal=crc_sig,
             counter_signal=ctr_sig,
@@ -260,6 +300,8 @@ class Contract:
             ranges=ranges,
             start_values=starts,
             layout=PackedLayout.of(m),
+            secoc_key_id=key_id,
+            secoc_length=sec_len,
         )
 
     def spec(self, name: str) -> MessageSpec:
@@ -275,15 +317,41 @@ class Contract:
     def tx_ids(self, node: str) -> set[int]:
         return {s.frame_id for s in self.by_id.values() if node in s.message.senders}
 
+    def filter_ids(self, node: str) -> set[int]:
+        """IDs ``node`` must hear: what it receives (DBC receivers), its own transmit IDs (a copy sent by
+        another node is forgery, to be seen and flagged), and messages without signals that it does not send
+        (raw-byte messages such as a UDS request name no receiver in the DBC)."""
+        raw = {s.frame_id for s in self.by_id.values() if not s.message.signals and node not in s.message.senders}
+        return self.rx_ids(node) | self.tx_ids(node) | raw
+
+    def can_filters(self, node: str) -> list[dict[str, Any]]:
+        """python-can ``can_filters`` for :meth:`filter_ids` (exact 11-bit matches): applied in the kernel
+        on SocketCAN, in python-can elsewhere, so a flood on other IDs never reaches the node's loop."""
+        return [{"can_id": fid, "can_mask": 0x7FF, "extended": False} for fid in sorted(self.filter_ids(node))]
+
+    def secoc_needs_fd(self) -> bool:
+        """Whether an authenticated message is longer than a classic frame (the bus must be opened for FD)."""
+        return any(s.secoc_key_id is not None and s.secoc_length > 8 for s in self.by_id.values())
+
+    def check_keys(self, keys: secoc_mod.KeyRing) -> None:
+        """ConfigError when a key ID the DBC names is missing from ``keys``."""
+        missing = sorted(
+            {s.secoc_key_id for s in self.by_id.values() if s.secoc_key_id is not None} - set(keys.key_ids)
+        )
+        if missing:
+            raise ConfigError(f"SecOC key file lacks key IDs {missing} that the DBC {self.path} names")
+
 
 # -- transmit ----------------------------------------------------------------------------------------
 
 
 class Transmitter:
     """Builds frames from the DBC with alive counter and CRC filled in.  Never raises in :meth:`frame`:
-    values are clamped into the DBC range (non-finite values become the start value) and counted."""
+    values are clamped into the DBC range (non-finite values become the start value) and counted.
 
-    def __init__(self, contract: Contract, names: Iterable[str]) -> None:
+    With ``keys``, messages the DBC marks for SecOC also get freshness and MAC (:mod:`tcu.secoc`)."""
+
+    def __init__(self, contract: Contract, names: Iterable[str], keys: secoc_mod.KeyRing | None = None) -> None:
         self.contract = contract
         self.specs = {n: contract.spec(n) for n in names}
         self._signals = {
@@ -291,6 +359,16 @@ class Transmitter:
             for n, spec in self.specs.items()
         }
         self._counters = dict.fromkeys(self.specs, COUNTER_MODULO - 1)  # first frame carries 0
+        self.keys = keys
+        self._secoc: dict[str, secoc_mod.SecOCSender] = {}
+        if keys is not None:
+            for n, spec in self.specs.items():
+                if spec.secoc_key_id is not None:
+                    if spec.secoc_key_id not in keys:
+                        raise ConfigError(f"SecOC: no key with ID {spec.secoc_key_id} for message {n}")
+                    self._secoc[n] = secoc_mod.SecOCSender(
+                        keys, spec.secoc_key_id, spec.data_id or 0, spec.secoc_length
+                    )
         self.clamped = 0
         self.encode_errors = 0
 
@@ -299,7 +377,8 @@ class Transmitter:
             self._counters[n] = COUNTER_MODULO - 1
 
     def payload(self, name: str, values: dict[str, float]) -> bytes:
-        """Encode ``values`` (physical units) of message ``name``; counter and CRC filled in."""
+        """Encode ``values`` (physical units) of message ``name``; counter and CRC (and, with SecOC,
+        freshness and MAC) filled in."""
         spec = self.specs[name]
         data: dict[str, float] = {}
         get = values.get
@@ -321,16 +400,20 @@ class Transmitter:
             raw = bytearray(spec.length)
         if spec.e2e:
             p01.e2e_p01_protect(raw, spec.data_id or 0, increment_counter=False)
+        sender = self._secoc.get(name)
+        if sender is not None:
+            return sender.protect(raw)
         return bytes(raw)
 
     def frame(self, name: str, values: dict[str, float], timestamp: float = 0.0) -> can.Message:
-        spec = self.specs[name]
+        data = FramePayload(self.payload(name, values))
         return can.Message(
-            arbitration_id=spec.frame_id,
-            data=FramePayload(self.payload(name, values)),
+            arbitration_id=self.specs[name].frame_id,
+            data=data,
             is_extended_id=False,
             timestamp=timestamp,
-            dlc=spec.length,
+            dlc=len(data),
+            is_fd=len(data) > 8,
         )
 
 
@@ -347,42 +430,88 @@ class RxState:
     """Counter of the last WRONG_SEQUENCE frame: the next frame decides if it was a gap or a stray."""
     last_ok_time: float = -math.inf
     valid: bool = False
-    bad_in_row: int = 0
+    good_times: deque[float] = field(default_factory=deque)
+    """Times of the last ``valid_after`` accepted frames (s)."""
     good_in_row: int = 0
+    """Accepted frames since the last rejected one (informational: validity does not use it)."""
+    bad_in_row: int = 0
+    """Rejected frames since the last accepted one (informational: validity does not use it)."""
     values: dict[str, float] = field(default_factory=dict)
     fresh: bool = False
     """A new accepted frame arrived since the consumer last cleared this flag."""
+    window_start: float = -math.inf
+    rejected_in_window: int = 0
+    flooded_until: float = -math.inf
+    """A flood of rejected frames on this ID was seen; flagged until this time (s)."""
+    floods: int = 0
+    """Windows in which this ID was flooded."""
+    secoc: secoc_mod.SecOCReceiver | None = None
+    length: int = 0
+    """Expected frame length: the DBC's, or the SecOC frame length with SecOC on."""
+    is_fd: bool = False
 
 
 @dataclass(frozen=True)
 class ValidityPolicy:
-    """Hysteresis of per-message validity: ``invalid_after`` bad in a row, ``valid_after`` good in a row.
-
-    Defaults follow opendbc (invalid after 5 counter faults) with a 3-frame re-validation.  ``max_lost``:
-    counter jumps of up to this many lost frames are OK_SOME_LOST, larger ones WRONG_SEQUENCE
-    (AUTOSAR Profile 1 MaxDeltaCounter = max_lost + 1).
+    """Per-message validity: ``valid_after`` accepted frames within one receive-timeout window make a
+    message valid; a whole window without one makes it invalid.  Rejected frames do not count against a
+    message (see the module doc); more than ``flood_factor`` x the window's cycles of them in one window
+    flag a flood on its ID.  ``max_lost``: counter jumps of up to this many lost frames are OK_SOME_LOST,
+    larger ones WRONG_SEQUENCE (AUTOSAR Profile 1 MaxDeltaCounter = max_lost + 1).
     """
 
-    invalid_after: int = 5
     valid_after: int = 3
     max_lost: int = 2
+    flood_factor: float = 2.0
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.valid_after, int) and self.valid_after >= 1):
+            raise ConfigError(f"validity: valid_after must be a whole number >= 1, got {self.valid_after!r}")
+        if not (isinstance(self.max_lost, int) and 0 <= self.max_lost <= 12):
+            raise ConfigError(f"validity: max_lost must be 0..12, got {self.max_lost!r}")
+        if not (math.isfinite(self.flood_factor) and self.flood_factor >= 1):
+            raise ConfigError(f"validity: flood_factor must be >= 1, got {self.flood_factor!r}")
 
 
 class Receiver:
     """Classifies received frames for one node and keeps per-message validity.
 
     Never raises on a frame.  ``counts`` holds how many frames got each classification.
+
+    ``time_base``: when set (s), a frame's own time on the caller's clock is ``msg.timestamp - time_base``,
+    and a frame older than its message's timeout at ``now`` is STALE (the real-time scheduler sets it; in
+    lockstep and in tests frame timestamps are not on the node's clock and no age is judged).
     """
 
-    def __init__(self, contract: Contract, node: str | None, policy: ValidityPolicy | None = None) -> None:
+    def __init__(
+        self,
+        contract: Contract,
+        node: str | None,
+        policy: ValidityPolicy | None = None,
+        keys: secoc_mod.KeyRing | None = None,
+    ) -> None:
         """``node=None`` is a bus monitor: it checks every message of the DBC and sends nothing."""
         self.contract = contract
         self.node = node
         self.policy = policy or ValidityPolicy()
+        self.keys = keys
         ids = set(contract.by_id) if node is None else contract.rx_ids(node)
-        self.rx: dict[int, RxState] = {fid: RxState(contract.by_id[fid]) for fid in ids}
+        self.rx: dict[int, RxState] = {}
+        for fid in ids:
+            spec = contract.by_id[fid]
+            st = RxState(spec, good_times=deque(maxlen=self.policy.valid_after), length=spec.length)
+            if keys is not None and spec.secoc_key_id is not None:
+                if spec.secoc_key_id not in keys:
+                    raise ConfigError(f"SecOC: no key with ID {spec.secoc_key_id} for message {spec.name}")
+                st.secoc = secoc_mod.SecOCReceiver(keys, spec.secoc_key_id, spec.data_id or 0, spec.length)
+                st.length = spec.secoc_length
+            st.is_fd = st.length > 8
+            self.rx[fid] = st
         self.own_tx = set() if node is None else contract.tx_ids(node)
         self.counts: dict[Classification, int] = dict.fromkeys(Classification, 0)
+        self.time_base: float | None = None
+        self.floods = 0
+        """Windows in which some subscribed ID was flooded with rejected frames (all IDs)."""
 
     def reset(self) -> None:
         for st in self.rx.values():
@@ -390,10 +519,18 @@ class Receiver:
             st.candidate = None
             st.last_ok_time = -math.inf
             st.valid = False
-            st.bad_in_row = st.good_in_row = 0
+            st.good_times.clear()
+            st.good_in_row = st.bad_in_row = 0
             st.values = {}
             st.fresh = False
+            st.window_start = -math.inf
+            st.rejected_in_window = 0
+            st.flooded_until = -math.inf
+            st.floods = 0
+            if st.secoc is not None:
+                st.secoc.reset()
         self.counts = dict.fromkeys(Classification, 0)
+        self.floods = 0
 
     @property
     def rejected_total(self) -> int:
@@ -402,6 +539,10 @@ class Receiver:
     def state(self, name: str) -> RxState:
         spec = self.contract.spec(name)
         return self.rx[spec.frame_id]
+
+    def flooded(self, now: float) -> bool:
+        """Whether any subscribed ID is being flooded with rejected frames at ``now``."""
+        return any(now < st.flooded_until for st in self.rx.values())
 
     def receive(self, msg: can.Message, now: float) -> Classification:
         """Classify ``msg`` received at ``now`` (s, caller's clock) and update validity."""
@@ -426,19 +567,38 @@ class Receiver:
         if st is None:
             return Classification.NOT_SUBSCRIBED
         spec = st.spec
+        base = self.time_base
+        t_frame = now
+        if base is not None:
+            ts = msg.timestamp
+            if ts == ts:  # not NaN
+                t_frame = min(now, ts - base)
+                if now - t_frame > spec.timeout + 1e-9 and spec.cycle_time:
+                    # queued while this node stalled: the sender's data of then, not of now (not the
+                    # sender's fault, so it does not count towards a flood either)
+                    return Classification.STALE
         data = msg.data
-        if len(data) != spec.length or msg.dlc != spec.length:
-            return self._bad(st, Classification.WRONG_LENGTH)
-        if spec.data_id is not None and not p01.e2e_p01_check(bytearray(data), spec.data_id):
-            return self._bad(st, Classification.WRONG_CRC)
+        if bool(msg.is_fd) != st.is_fd:
+            return self._bad(st, Classification.WRONG_FORMAT, now)
+        if len(data) != st.length or msg.dlc != st.length:
+            return self._bad(st, Classification.WRONG_LENGTH, now)
+        payload = data
+        if st.secoc is not None:
+            if not st.secoc.verify(data, now):
+                return self._bad(st, Classification.WRONG_MAC, now)
+            payload = data[: spec.length]
+        if spec.data_id is not None and not p01.e2e_p01_check(bytearray(payload), spec.data_id):
+            if payload[1] & 0x0F == 0x0F and e2e_p01_crc(spec.data_id, payload) == payload[0]:
+                return self._bad(st, Classification.OUT_OF_RANGE, now)  # counter 15, never sent (0..14)
+            return self._bad(st, Classification.WRONG_CRC, now)
         try:
-            values = spec.decode(data)
+            values = spec.decode(payload)
         except Exception:
-            return self._bad(st, Classification.WRONG_LENGTH)
+            return self._bad(st, Classification.WRONG_LENGTH, now)
         for sig, (lo, hi) in spec.ranges.items():
             v = values[sig]
             if not (lo <= v <= hi):
-                return self._bad(st, Classification.OUT_OF_RANGE)
+                return self._bad(st, Classification.OUT_OF_RANGE, now)
         result = Classification.OK
         if spec.counter_signal is not None:
             counter = int(values[spec.counter_signal])
@@ -446,7 +606,7 @@ class Receiver:
             if last is not None:
                 delta = (counter - last) % COUNTER_MODULO
                 if delta == 0:
-                    return self._bad(st, Classification.REPEATED)
+                    return self._bad(st, Classification.REPEATED, now)
                 ok_step = 1 <= delta <= self.policy.max_lost + 1
                 cand = st.candidate
                 if (
@@ -460,33 +620,48 @@ class Receiver:
                 if not ok_step:
                     # a replayed or stray frame must not move the reference: remember it as a candidate
                     st.candidate = counter
-                    return self._bad(st, Classification.WRONG_SEQUENCE)
+                    return self._bad(st, Classification.WRONG_SEQUENCE, now)
                 st.candidate = None
                 if delta > 1:
                     result = Classification.OK_SOME_LOST
             st.last_counter = counter
         st.values = values
         st.fresh = True
-        st.last_ok_time = now
-        st.bad_in_row = 0
+        st.last_ok_time = t_frame
         st.good_in_row += 1
-        if not st.valid and st.good_in_row >= self.policy.valid_after:
+        st.bad_in_row = 0
+        good = st.good_times
+        good.append(t_frame)
+        if not st.valid and len(good) == good.maxlen and t_frame - good[0] <= spec.timeout + 1e-9:
             st.valid = True
         return result
 
-    def _bad(self, st: RxState, c: Classification) -> Classification:
-        st.good_in_row = 0
+    def _bad(self, st: RxState, c: Classification, now: float) -> Classification:
+        """Count a rejected frame towards its ID's flood window (validity is not touched)."""
         st.bad_in_row += 1
-        if st.bad_in_row >= self.policy.invalid_after:
-            st.valid = False
+        st.good_in_row = 0
+        spec = st.spec
+        window = spec.timeout
+        if window <= 0:
+            return c
+        if now - st.window_start > window:
+            st.window_start = now
+            st.rejected_in_window = 0
+        st.rejected_in_window += 1
+        if st.rejected_in_window == math.ceil(self.policy.flood_factor * spec.timeout_cycles):
+            st.floods += 1
+            self.floods += 1
+            st.flooded_until = now + window
+        elif st.rejected_in_window > self.policy.flood_factor * spec.timeout_cycles:
+            st.flooded_until = now + window
         return c
 
     def update(self, now: float) -> None:
-        """Apply receive timeouts at ``now``: a message silent for its timeout turns invalid."""
+        """Apply receive timeouts at ``now``: a message without an accepted frame for its timeout turns
+        invalid."""
         for st in self.rx.values():
             if st.valid and now - st.last_ok_time > st.spec.timeout + 1e-9:
                 st.valid = False
-                st.good_in_row = 0
 
 
 # -- bus load ----------------------------------------------------------------------------------------
@@ -509,7 +684,7 @@ def bus_load(contract: Contract, bitrate: float | None = None, exclude_senders: 
     excluded = set(exclude_senders)
     total = 0.0
     for spec in contract.by_id.values():
-        if excluded & set(spec.message.senders):
+        if excluded & set(spec.message.senders) or not spec.cycle_time:  # no cycle: spontaneous, no periodic load
             continue
         total += frame_bits(spec.length) / spec.cycle_time
     return total / bitrate

@@ -186,6 +186,9 @@ class RealtimeScheduler:
         period, clock, stats = self.period, self.clock, self.stats
         self.start_time = start = clock()
         self.epoch0 = epoch0 = self.wall_clock()
+        set_epoch = getattr(self.node, "set_frame_epoch", None)
+        if set_epoch is not None:  # the node judges each frame's age from its timestamp (STALE after a stall)
+            set_epoch(epoch0)
         restamp = self.restamp
         due = now = 0.0
         drained = True  # the last recv found the queue empty

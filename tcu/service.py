@@ -52,6 +52,8 @@ from tcu.controllers.slip import CONTROLLERS, ControllerConfig, SlipController, 
 from tcu.errors import ConfigError
 from tcu.faults import FAILSAFE_CAUSES, Fault
 from tcu.params import NominalModel
+from tcu.plausibility import ResidualConfig, ResidualMonitor
+from tcu.secoc import KeyRing
 from tcu.units import PA_PER_KPA, RAD_S_PER_RPM, RPM_PER_RAD_S
 
 
@@ -117,10 +119,17 @@ class TcuConfig:
     policy: ValidityPolicy = field(default_factory=ValidityPolicy)
     calibration: Calibration | None = None
     """The stored clutch calibration to start from (``--calibration FILE``); None: the nominal clutch."""
+    secoc_keys: KeyRing | None = field(default=None, repr=False)
+    """SecOC keys (``--secoc-keys FILE``): authenticate the messages the DBC marks; None: E2E only."""
+    residual: ResidualConfig | None = field(default_factory=ResidualConfig)
+    """Residual-based plausibility (:mod:`tcu.plausibility`), judged in SLIP; on by default with the bounds
+    calibrated on the fault-free study (0 alarms there, docs/reliability-benchmarks.md); None: off."""
 
     def __post_init__(self) -> None:
-        if self.controller not in CONTROLLERS:
-            raise ConfigError(f"unknown controller {self.controller!r}; choose one of {', '.join(CONTROLLERS)}")
+        if self.controller not in CONTROLLERS:  # a registered or MODULE:CLASS plug-in, or a one-line error
+            from tcu.controllers.registry import resolve
+
+            resolve(self.controller)
         for name in (
             "tick",
             "engage_rate",
@@ -161,6 +170,12 @@ class TcuCounters:
     """Samples rejected because a speed value stopped changing (a subset of ``implausible_samples``)."""
     foreign_commands: int = 0
     tx_failures: int = 0
+    output_gaps: int = 0
+    """Ticks that came later than the actuator's command timeout (a stall): the clutch had released."""
+    flood_windows: int = 0
+    """Receive windows in which one of the TCU's receive IDs was flooded with rejected frames."""
+    residual_alarms: int = 0
+    """Samples whose model residual exceeded its bound (a subset of ``implausible_samples``)."""
 
 
 class TcuCore:
@@ -170,17 +185,25 @@ class TcuCore:
     def __init__(self, config: TcuConfig, contract: Contract) -> None:
         self.config = config
         self.contract = contract
-        self.rx = Receiver(contract, "TCU", config.policy)
-        self.tx = Transmitter(contract, ("TCC_COMMAND", "TCU_STATUS", "TCU_DIAG"))
+        self.rx = Receiver(contract, "TCU", config.policy, config.secoc_keys)
+        self._has_diag2 = "TCU_DIAG2" in contract.by_name  # a DBC from before TCU_DIAG2: not sent
+        sent = ("TCC_COMMAND", "TCU_STATUS", "TCU_DIAG") + (("TCU_DIAG2",) if self._has_diag2 else ())
+        self.tx = Transmitter(contract, sent, config.secoc_keys)
+        self.residual = (
+            ResidualMonitor(config.residual, config.nominal, config.tick) if config.residual is not None else None
+        )
+        self._actuator_timeout = contract.spec("TCC_COMMAND").timeout
         self.controller: SlipController = make_slip_controller(
             config.controller, config.nominal, config.control, config.calibration
         )
+        self.controller.torque_cycle = contract.spec("ENGINE_TORQUE").cycle_time
         self._speed = self.rx.state("SPEED_SENSORS")
         self._torque = self.rx.state("ENGINE_TORQUE")
         self._tester = self.rx.state("TESTER_REQUEST")
         spec = contract.spec
         self._status_every = max(1, round(spec("TCU_STATUS").cycle_time / config.tick))
         self._diag_every = max(1, round(spec("TCU_DIAG").cycle_time / config.tick))
+        self._diag2_every = max(1, round(spec("TCU_DIAG2").cycle_time / config.tick)) if self._has_diag2 else 0
         self._command_every = max(1, round(spec("TCC_COMMAND").cycle_time / config.tick))
         self.reset()
 
@@ -197,6 +220,10 @@ class TcuCore:
         self._last_speeds: tuple[float, float] | None = None
         self._last_speeds_time = 0.0
         self._implausible_run = 0
+        self._residual_run = 0
+        self.residual_latched = False
+        """A residual alarm qualified (``implausible_after`` in a row): IMPLAUSIBLE_SENSOR until reset."""
+        self._last_rejected: tuple[float, float] | None = None
         self._raw_speeds: tuple[float, float] = (math.nan, math.nan)
         self._changed_at: tuple[float, float] = (0.0, 0.0)
         self._bus_error_until = -math.inf
@@ -211,6 +238,12 @@ class TcuCore:
         self._entry_filters_primed = False
         self._entry_target: float | None = None
         self._slip_since = math.inf
+        if self.residual is not None:
+            self.residual.reset()
+
+    def set_frame_epoch(self, epoch0: float) -> None:
+        """Frames carry epoch time ``epoch0 + now``: judge each frame's age from it (STALE after a stall)."""
+        self.rx.time_base = epoch0
 
     # -- receive ---------------------------------------------------------------------------------------
     def on_frame(self, msg: can.Message, now: float) -> Classification:
@@ -287,14 +320,41 @@ class TcuCore:
             # late frames the shafts have had that long to accelerate
             limit = cfg.max_accel * max(now - self._last_speeds_time, cfg.tick)
             lp, lt = self._last_speeds
-            if abs(wp - lp) > limit or abs(wt - lt) > limit:
-                ok = False
+            step_p, step_t = abs(wp - lp) > limit, abs(wt - lt) > limit
+        else:
+            step_p = step_t = False
+        # a capture unit repeats its last period until the next tooth edge (2.4 ms across a 60-2 wheel's
+        # gap at 1200 RPM): the same glitched reading again is no new evidence of a fault
+        rej_p, rej_t = self._last_rejected or (math.nan, math.nan)
+        repeated_glitch = ok and (step_p or step_t) and (not step_p or wp == rej_p) and (not step_t or wt == rej_t)
+        if step_p or step_t:
+            ok = False
+        res = self.residual
+        if res is not None:
+            if self.state != TccState.SLIP:
+                res.reset()
+                self._residual_run = 0
+            elif ok:
+                if res.plausible(wp, wt, self.pressure, self._engine_torque(), now):
+                    self._residual_run = 0
+                else:
+                    ok = False
+                    self.counters.residual_alarms += 1
+                    self._residual_run += 1
+                    if self._residual_run >= cfg.implausible_after:
+                        # speeds the driveline cannot produce: a forger (or a sensor) that keeps going, and
+                        # that the monitor, which judges only in SLIP, could never see healed -- latched
+                        # until restart, so the TCU does not re-engage into the same forged speeds
+                        self.residual_latched = True
         if ok:
             self._implausible_run = 0
             self.omega_p, self.omega_t = wp, wt
             self._last_speeds, self._last_speeds_time = (wp, wt), now
+            self._last_rejected = None
         else:
-            self._implausible_run += 1
+            if not repeated_glitch:
+                self._implausible_run += 1
+            self._last_rejected = (wp, wt)
             self.counters.implausible_samples += 1
             if self._implausible_run >= cfg.implausible_after:
                 # re-anchor so a genuine level change can recover
@@ -358,15 +418,27 @@ class TcuCore:
         dt = cfg.tick if self.last_time is None else now - self.last_time
         if dt <= 0:
             dt = cfg.tick
+        gap = self.last_time is not None and dt > self._actuator_timeout + 1e-9
         self.last_time = now
         self.counters.ticks += 1
         self.rx.update(now)
+        if gap:
+            # no command reached the actuator for longer than its timeout: it has released the clutch on its
+            # own.  Start again from zero pressure and re-engage by the ramp once the inputs have been
+            # healthy for recovery_time; the controller never sees the gap as one long dt.
+            self.counters.output_gaps += 1
+            self.controller.stage.reset(0.0)
+            if self.state in (TccState.ENGAGING, TccState.SLIP):
+                self.state = TccState.OPEN
+            self._healthy_since = None
+            if self.residual is not None:
+                self.residual.reset()
         engine_torque = self._engine_torque()
         plausible = self._read_speeds(now, self._in_drive(engine_torque, now))
         faults = self.faults & Fault.FOREIGN_COMMAND
         if not self._speed.valid:
             faults |= Fault.SENSOR_INVALID
-        if not plausible:
+        if not plausible or self.residual_latched:
             faults |= Fault.IMPLAUSIBLE_SENSOR
         if now < self._bus_error_until:
             faults |= Fault.BUS_ERROR
@@ -375,6 +447,7 @@ class TcuCore:
         enabled, target = self._tester_request()
         if not self._tester.valid and not cfg.always_enabled:
             faults |= Fault.TESTER_TIMEOUT
+        self.counters.flood_windows = self.rx.floods
         self.slip_target = target
         stage = self.controller.stage
         slip = self.omega_p - self.omega_t
@@ -442,20 +515,53 @@ class TcuCore:
         if k % self._status_every == 0:
             frames.append(self.status_frame(now, slip))
         if k % self._diag_every == 0:
-            c = self.counters
-            frames.append(
-                self.tx.frame(
-                    "TCU_DIAG",
-                    {
-                        "OverrunCount": min(c.overruns, 65535),
-                        "RejectedFrames": min(self.rx.rejected_total, 65535),
-                        "FailSafeEntries": min(c.failsafe_entries, 255),
-                        "ForeignCommandFrames": min(c.foreign_commands, 255),
-                    },
-                    now,
-                )
-            )
+            frames.append(self.diag_frame(now))
+        if self._diag2_every and k % self._diag2_every == self._diag2_every // 2:  # half a cycle after TCU_DIAG
+            frames.append(self.diag2_frame(now))
         return frames
+
+    def diag_frame(self, now: float) -> can.Message:
+        """TCU_DIAG: counters saturate at their signal's maximum and ``CounterSaturated`` then says so (a
+        reader cannot mistake a stopped counter for a quiet bus); ``RxFlood`` while an ID is flooded."""
+        c = self.counters
+        raw = {
+            "OverrunCount": (c.overruns, 65535),
+            "RejectedFrames": (self.rx.rejected_total, 65535),
+            "FailSafeEntries": (c.failsafe_entries, 255),
+            "ForeignCommandFrames": (c.foreign_commands, 255),
+        }
+        values = {name: float(min(v, top)) for name, (v, top) in raw.items()}
+        values["CounterSaturated"] = float(any(v >= top for v, top in raw.values()))
+        values["RxFlood"] = float(self.rx.flooded(now))
+        return self.tx.frame("TCU_DIAG", values, now)
+
+    DIAG2_ROLLING: tuple[tuple[str, int], ...] = (
+        ("OutputGaps", 16),
+        ("TxFailures", 4096),
+        ("StaleFrames", 4096),
+        ("FloodWindows", 256),
+        ("ResidualAlarms", 256),
+        ("StaleSamples", 256),
+    )
+    """TCU_DIAG2's signals and their modulus (2^length)."""
+
+    def diag2_counts(self) -> dict[str, int]:
+        """The full counts TCU_DIAG2 reports (before the modulus), by signal name."""
+        c = self.counters
+        return {
+            "OutputGaps": c.output_gaps,
+            "TxFailures": c.tx_failures,
+            "StaleFrames": self.rx.counts[Classification.STALE],
+            "FloodWindows": self.rx.floods,
+            "ResidualAlarms": c.residual_alarms,
+            "StaleSamples": c.stale_samples,
+        }
+
+    def diag2_frame(self, now: float) -> can.Message:
+        """TCU_DIAG2: the counters TCU_DIAG has no room for, as rolling counters (count modulo 2^length: they
+        never stop; a reader takes the difference of consecutive frames modulo 2^length)."""
+        counts = self.diag2_counts()
+        return self.tx.frame("TCU_DIAG2", {n: float(counts[n] % m) for n, m in self.DIAG2_ROLLING}, now)
 
     def status_frame(self, now: float, slip: float | None = None) -> can.Message:
         from tcu.faults import fault_signals  # one 1-bit signal per flag (the DBC's FaultXxx)

@@ -17,9 +17,17 @@ from tcu.service import TccState, TcuConfig, TcuCore
 
 @pytest.mark.parametrize("level", [0.0, 10.0])
 @pytest.mark.parametrize("controller", CONTROLLERS)
-def test_thesis_scenario_holds_slip_without_lockup(controller, level):
-    res = run_closed_loop(RunSpec(controller=controller, level_pct=level, seed=1))
+def test_thesis_scenario_holds_slip_without_lockup(tcc_rig, controller, level):
+    """Through the pytest plugin (tcc_rig) and its assertions by DBC name, so they run on every CI run."""
+    res = tcc_rig(controller=controller, scenario="thesis", level_pct=level, seed=1)
     m = res.metrics
+    engaged = res.expect("TCU_STATUS", TccState="SLIP", within=4.5)
+    assert engaged == pytest.approx(m["engaged_at_s"], abs=0.011)  # TCU_STATUS (10 ms) vs TCC_COMMAND (1 ms)
+    res.assert_no_lockup()
+    for message in ("SPEED_SENSORS", "ENGINE_TORQUE", "TCC_COMMAND", "TCU_STATUS"):
+        res.assert_cycle_time(message, tolerance=0.01)
+    for message in ("SPEED_SENSORS", "ENGINE_TORQUE", "TCC_COMMAND", "TCU_STATUS", "TESTER_REQUEST"):
+        res.assert_e2e(message)
     print(
         f"{controller} {level:g} %: rms {m['rms_error_rpm']:.2f} RPM, tracking {m['tracking_rms_rpm']:.2f} RPM, "
         f"min slip {m['min_slip_rpm']:.1f} RPM, isolation {m['isolation_ratio']:.3f}"
@@ -86,13 +94,16 @@ def test_realtime_services_reach_slip_and_exchange_frames(contract):
 
 
 @pytest.mark.parametrize("controller", CONTROLLERS)
-def test_tipout_coast_then_tipin_recovers_slip_control(controller):
+def test_tipout_coast_then_tipin_recovers_slip_control(tcc_rig, controller):
     """`tipout`: at 60 N·m in slip control, the engine torque ramps to -15 N·m (coast: the turbine drives
     the engine) and back to 90 N·m.  Pass: no fail-safe entry (coast is not a sensor fault), the idle
     governor keeps the engine above 600 RPM, the stator never turns faster than 1.5x the faster shaft,
     and within 2 s of the tip-in the slip (50 ms mean) is back within 20 RPM of its 50 RPM target and
     stays there to the end."""
-    res = run_closed_loop(RunSpec(controller=controller, level_pct=10.0, seed=0, scenario="tipout"))
+    res = tcc_rig(controller=controller, level_pct=10.0, seed=0, scenario="tipout")
+    with pytest.raises(AssertionError, match="it did not come"):  # coast is not a sensor fault
+        res.expect("TCU_STATUS", TccState="FAIL_SAFE")
+    res.assert_slip_within(20.0, after=5.2 + 2.0, mean_over=0.05)
     d = {k: np.asarray(v) for k, v in res.data.items()}
     assert res.metrics["failsafe_entries"] == 0
     coast = (d["t"] > 3.3) & (d["t"] < 5.0)

@@ -20,6 +20,9 @@ def test_crc8_sae_j1850_check_value():
 def test_every_message_has_cycle_time_comment_and_e2e_where_control_relevant(contract):
     for spec in contract.by_id.values():
         m = spec.message
+        if m.send_type == "spontaneous":  # UDS over ISO-TP: raw bytes, no cycle, no E2E (tests/test_uds.py)
+            assert spec.cycle_time == 0.0 and not m.signals and not spec.e2e and m.comment and "no E2E" in m.comment
+            continue
         assert spec.cycle_time > 0 and m.comment
         assert all(s.comment for s in m.signals), m.name
         if "DEBUG" not in m.senders:

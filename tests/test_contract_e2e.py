@@ -127,6 +127,9 @@ def test_every_message_declares_its_send_type_and_cycle_time(contract):
     for spec in contract.by_id.values():
         m = spec.message
         assert m.dbc is not None and "GenMsgSendType" in m.dbc.attributes, m.name
+        if m.send_type == "spontaneous":  # the UDS request/response: event-driven, no cycle time
+            assert m.name.startswith("UDS_") and not m.cycle_time, m.name
+            continue
         assert m.send_type in ("cyclic", "cyclicAndSpontaneous", "cyclicIfActive"), m.name
         assert m.cycle_time and m.cycle_time > 0, m.name
     assert contract.spec("TESTER_REQUEST").cycle_time == pytest.approx(0.1)

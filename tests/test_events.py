@@ -129,3 +129,12 @@ def test_plant_clutch_follows_friction_and_kiss_inputs():
     assert tc.clutch_torque(p, slip) == pytest.approx(expected)
     tc.inputs = NO_INPUTS
     assert tc.clutch_torque(p, slip) == t0
+
+
+def test_plant_emulator_cli_refuses_bad_disturbances_before_opening_a_bus(capsys):
+    from plant_emulator.cli import main
+
+    assert main(["--interface", "virtual", "--disturbance", "earthquake", "--duration", "0.1"]) == 2
+    assert "unknown disturbance" in capsys.readouterr().err
+    assert main(["--interface", "virtual", "--plant", "kfactor", "--level", "10", "--duration", "0.1"]) == 2
+    assert "kfactor plant takes physical disturbances" in capsys.readouterr().err

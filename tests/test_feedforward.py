@@ -86,7 +86,7 @@ def test_defaults_meet_the_margin_rule_and_are_the_fastest_that_do(name):
         assert m.phase_margin_deg >= 44.5 and m.gain_margin_db >= 5.9
     value, _ = design_bandwidth(name, iterations=7)
     defaults = dataclasses.asdict(ControllerConfig())
-    (key, designed), = knob(value).items()
+    ((key, designed),) = knob(value).items()
     current = defaults[key]
     current = -current[0] if isinstance(current, tuple) else current
     designed = -designed[0] if isinstance(designed, tuple) else designed

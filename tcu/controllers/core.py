@@ -326,10 +326,12 @@ class DopcCore:
             raise DesignError(f"DA-DOPC needs Q/R > 0 and 0 < mu < 1, got {q_over_r}, {mu}")
         self.model = model
         self.known = known
-        # the measured input is cancelled like the thesis' (3.15) cancels d: u_k = -(C_r B)^+ C_r g w,
-        # outside the Q/R trade-off, and the one-step law handles what remains
+        # a change of the measured input is cancelled like the thesis' (3.15) cancels d,
+        # u_k = -(C_r B)^+ C_r g (w - w_0), outside the Q/R trade-off (w_0 at reset: bumpless); the
+        # one-step law and the LMS handle what remains
         crb_pinv = np.linalg.pinv(C_r @ model.B)
         self._k_known = np.zeros(model.B.shape[1]) if known is None else -(crb_pinv @ (C_r @ known))
+        self._w0 = 0.0
         self.C_r = C_r
         self.idx = measured_indices(model.C)
         self.unmeasured = [i for i in range(model.A.shape[0]) if i not in self.idx]
@@ -346,6 +348,7 @@ class DopcCore:
         self.x = equilibrium_state(self.model, y, u0, self.known, w)
         self.d_hat = np.zeros(self.C_r.shape[0])
         self._last_r = None
+        self._w0 = w
 
     @property
     def record(self) -> CoreRecord:
@@ -378,7 +381,7 @@ class DopcCore:
             if not pushes_down:
                 self.d_hat = self.d_hat + step
         self._last_r = r
-        u_k = self._k_known * w
+        u_k = self._k_known * (w - self._w0)
         free = self.C_r @ (x_new + dt * (m.A @ x_new + m.e + g + m.B @ u_k)) + self.d_hat  # C A_bar x + C e_bar + d_hat
         return np.asarray(self._gain_for(dt) @ (r - free) + u_k)
 

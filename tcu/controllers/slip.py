@@ -40,8 +40,24 @@ from tcu.params import NominalModel
 
 ControllerName = Literal["idobc", "ddobc", "dopc", "pi"]
 CONTROLLERS: tuple[ControllerName, ...] = ("idobc", "ddobc", "dopc", "pi")
-CONTROLLER_CODES = {"pi": 0, "dopc": 1, "ddobc": 2, "idobc": 3}
-"""Values of ``TCU_STATUS.ActiveController`` (the DBC's VAL_ table)."""
+
+
+class _ControllerCodes(dict[str, int]):
+    """The built-ins' codes; a plugged controller's from :mod:`tcu.controllers.registry` on lookup."""
+
+    _plugged: dict[str, int] = {}  # noqa: RUF012 -- a cache, so that a status frame costs no entry-point scan
+
+    def __missing__(self, name: str) -> int:
+        if name not in self._plugged:
+            from tcu.controllers.registry import resolve
+
+            self._plugged[name] = resolve(name).code
+        return self._plugged[name]
+
+
+CONTROLLER_CODES = _ControllerCodes({"pi": 0, "dopc": 1, "ddobc": 2, "idobc": 3})
+"""Values of ``TCU_STATUS.ActiveController`` (the DBC's VAL_ table); a plugged controller reports its
+``code`` (default :data:`tcu.controllers.registry.PLUGIN_CODE`)."""
 
 Core = DDobcCore | IDobcCore | DopcCore | PiCore
 
@@ -87,8 +103,8 @@ class ControllerConfig:
     feedforward: bool = True
     """ENGINE_TORQUE as a measured disturbance (feed-forward) in every controller."""
     feedforward_lead: bool = False
-    """Lead the feed-forward by ``torque_signal_latency`` (off: with the actuator lead on the whole
-    request, the extra lead raised the tip-in peak on the nominal plant, 7.1 -> 8.5 RPM)."""
+    """Extrapolate ENGINE_TORQUE by ``torque_signal_latency`` (off by default: it trims the slip's rise
+    during a tip-in but deepens the dip after it, where the driveline's torsional mode rings)."""
     torque_signal_latency: float = 0.025
     """s, how late ENGINE_TORQUE reports the engine's torque: the ECM torque model's lag (~20 ms) plus half
     its 10 ms cycle -- a calibration of the powertrain CAN signal, from the ECM's specification."""
@@ -135,10 +151,14 @@ def _stator_pole(model: LinearModel) -> float:
 
 
 def _controller_name(name: str) -> ControllerName:
+    """A built-in's name as is; a registered or ``MODULE:CLASS`` plug-in's once it resolves
+    (:func:`tcu.controllers.registry.resolve`: one-line :class:`ConfigError` otherwise)."""
     for known in CONTROLLERS:
         if name == known:
             return known
-    raise ConfigError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}")
+    from tcu.controllers.registry import resolve
+
+    return resolve(name).name  # type: ignore[return-value]
 
 
 def physical_core(name: ControllerName, model: LinearModel, cfg: ControllerConfig) -> Core:
@@ -219,14 +239,16 @@ class SlipController:
     """Steady clutch torque per N·m of engine torque in the core's law (the lead's gain)."""
     lead: ActuatorLead | None = None
     """Lead on the torque request against the actuator's lag."""
+
     _applied: float = 0.0
     _limit: int = 0
     _te: float = math.nan
-    _te_lp: float = math.nan
+    torque_cycle: float = 0.01
+    """s, ENGINE_TORQUE's cycle time (the shell sets it from the DBC)."""
+    _te_sample: float = math.nan
+    _te_slope: float = 0.0
+    _te_age: float = 0.0
     record: ControlRecord = field(default_factory=ControlRecord)
-
-    LEAD_FILTER = 50.0
-    """rad/s: ENGINE_TORQUE (a 10 ms staircase) is low-passed at this pole before its rate is taken."""
 
     def __post_init__(self) -> None:
         self._slip_gain = float(-(SLIP_ROW @ self.model.B)[0])
@@ -245,7 +267,7 @@ class SlipController:
         self._limit = 0
         if math.isfinite(engine_torque):
             self._te = engine_torque
-        self._te_lp = self._te
+        self._te_sample, self._te_slope, self._te_age = math.nan, 0.0, 0.0
         w = self._w()
         y = np.array([omega_p, omega_t])
         u0 = np.array([self._applied])
@@ -269,16 +291,23 @@ class SlipController:
         return max(self._te - self.capacity_map.pump_torque(omega_p, omega_p - slip_target), 0.0)
 
     def _lead(self, engine_torque: float, dt: float) -> float:
-        """``lead_time * ff_gain * dT_e/dt`` of the low-passed engine torque, N·m (0 while invalid)."""
+        """Feed-forward of the engine torque ``lead_time`` ahead, N·m (0 while invalid or steady).
+
+        ENGINE_TORQUE is a staircase (one value per ``torque_cycle``) that lags the engine by the ECM's
+        torque model; the slope between its last two values, held for at most 1.5 cycles, extrapolates
+        it by its age plus ``lead_time``.  A filtered derivative would add its own lag to the lead."""
         if not (self.feedforward and self.lead_time > 0.0 and math.isfinite(engine_torque)):
-            self._te_lp = self._te
+            self._te_sample, self._te_slope, self._te_age = math.nan, 0.0, 0.0
             return 0.0
-        if not math.isfinite(self._te_lp):
-            self._te_lp = engine_torque
-        a = math.exp(-self.LEAD_FILTER * dt)
-        rate = self.LEAD_FILTER * (engine_torque - self._te_lp)
-        self._te_lp = a * self._te_lp + (1.0 - a) * engine_torque
-        return self.lead_time * self.ff_gain * rate
+        if engine_torque != self._te_sample:
+            if math.isfinite(self._te_sample) and self._te_age > 0.0:
+                self._te_slope = (engine_torque - self._te_sample) / self._te_age
+            self._te_sample, self._te_age = engine_torque, 0.0
+        if self._te_age > 1.5 * self.torque_cycle:
+            self._te_slope = 0.0  # no new value for 1.5 cycles: the signal is steady
+        lead = self.ff_gain * self._te_slope * (self._te_age + self.lead_time)
+        self._te_age += dt
+        return lead
 
     def step(
         self,
@@ -362,7 +391,12 @@ def make_slip_controller(
     nominal = nominal or NominalModel()
     cfg = config or ControllerConfig()
     model = physical_form(nominal)
-    core = physical_core(name, model, cfg)
+    if name in CONTROLLERS:
+        core = physical_core(name, model, cfg)
+    else:  # a plug-in: the same shell (output stage, actuator model, adaptation, fail-safe) around it
+        from tcu.controllers.registry import plugged_core
+
+        core = plugged_core(name, model, cfg, nominal)  # type: ignore[assignment]
     stage = OutputStage(nominal.clutch, rate_limit=cfg.rate_limit, stroke_tolerance=cfg.stroke_tolerance)
     capacity = CapacityMap(nominal.converter)
     nominal_cal = Calibration(stage.nominal_gain, stage.nominal_stroke)

@@ -1,0 +1,169 @@
+"""Residual-based plausibility: speeds the TCU's nominal model cannot explain.
+
+E2E and the rule checks of :mod:`tcu.service` see corrupted, lost, frozen and physically impossible
+values; a forger who keeps counter and CRC right and moves a speed smoothly passes all of them.  This
+module runs a Luenberger observer of the nominal linear model (:func:`tcu.linear_model.physical_form`: pump,
+turbine and stator speed; the engine torque a known input; the clutch torque the TCU commands, through the
+nominal actuator lag) on the measured speeds.
+
+The residual is the **innovation** ``y - C x_hat`` of each speed, low-passed at 3 Hz (below the firing
+ripple), judged against a bound per speed -- not the rate of a disturbance estimate.  Why: for this
+observer the innovation *is* the unexplained torque on a shaft, seen through the observer's bandwidth
+(steady state ``~ d / (J lambda)``), and it is what stays small when the speeds follow the torques that act on
+the shafts; a disturbance-estimate rate differentiates the same information and amplifies the firing
+ripple.  What discriminates a forgery from a physical disturbance is *which* consequence the model cannot
+explain.  The forged ramp itself (turbine -100 RPM in 0.5 s) is no discriminator: on the turbine shaft's
+12.3 kg m^2 (the reflected vehicle) it is a 260 N·m load, a gentle braking's size, and its turbine
+innovation (~13 RPM) overlaps the fault-free range (up to 11.7 RPM at a tip-out).  What a physical
+disturbance never does is what the forgery makes the clutch do: the TCU raises the pressure against a
+slip that is not there, the clutch locks (true slip < 5 RPM 237 ms after the onset), and from then on the
+measured speeds stop responding to the commanded clutch torque -- the pump innovation, at most 38.8 RPM on
+every fault-free run, passes 60 RPM 0.43 s after the onset.  The monitor therefore detects the forgery's
+consequence, not its onset: it stops a lock-up held for seconds, it does not prevent the first one
+(SecOC does, by rejecting the frames).
+
+Measured (docs/reliability-benchmarks.md): 0 alarms over 200 fault-free runs; forge-ramp FAIL_SAFE 437 ms
+after the onset, 0 kPa at 503 ms; ~1.7 us per sample (plain floats), tick median +2.4 us.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from tcu.controllers.design import observer_gain
+from tcu.errors import ConfigError
+from tcu.linear_model import discretize, physical_form
+from tcu.params import NominalModel
+from tcu.units import RAD_S_PER_RPM
+
+
+@dataclass(frozen=True)
+class ResidualConfig:
+    """Observer poles, residual filter and alarm bounds.
+
+    The bounds are a calibration: the largest residual over the fault-free set (every disturbance of the
+    physical-disturbance study on the nominal, 30 %-mismatched, clutch -30 % / +30 % and K-factor plants,
+    all four controllers on the nominal plant, seeds 0-1, and the thesis, cruise and tipout scenarios;
+    ``python tests/test_residual.py``) was 38.8 RPM on the pump (clutch -30 % with a grade) and 11.7 RPM on
+    the turbine (tip-out, ddobc), and each bound is 1.5 x that, rounded up.  The margin's reason: the
+    residual is linear in the unmodelled torque, so 1.5 x admits a plant or disturbance 50 % beyond the
+    worst the study contains (a clutch 45 % weak on a grade, a tip-out half again as large) before a false
+    alarm -- which latches the TCU in FAIL_SAFE for the drive cycle, so it must be rarer than the study's
+    two seeds can show.  A larger margin delays the forge-ramp detection by ~15 ms per 5 RPM of pump bound.
+
+    Attributes
+    ----------
+    observer_poles : continuous-time observer poles, rad/s.  Slow enough that a smooth forged ramp is not
+        followed at once (the innovation is the ramp rate over the pole), fast enough that the model error
+        of an unmodelled load or a 30 % parameter mismatch is absorbed within a few hundred ms.
+    filter_pole : the innovation's low-pass, rad/s (below the 40-50 Hz firing ripple).
+    pump_bound_rpm, turbine_bound_rpm : alarm when the low-passed innovation of that speed exceeds this, RPM
+        (60 = 1.5 x 38.8 rounded up; 18 = 1.5 x 11.7 rounded up).
+    settle : the residual is judged only after the observer has run this long (s) since its last reset.
+    """
+
+    observer_poles: tuple[float, float, float] = (-20.0, -25.0, -60.0)
+    filter_pole: float = 2 * math.pi * 3.0
+    pump_bound_rpm: float = 60.0
+    turbine_bound_rpm: float = 18.0
+    settle: float = 0.3
+
+    def __post_init__(self) -> None:
+        if len(self.observer_poles) != 3 or not all(math.isfinite(p) and p < 0 for p in self.observer_poles):
+            raise ConfigError(f"residual: observer_poles must be three negative numbers, got {self.observer_poles}")
+        for name in ("filter_pole", "pump_bound_rpm", "turbine_bound_rpm", "settle"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ConfigError(f"residual: {name} must be a finite positive number, got {v!r}")
+
+
+class ResidualMonitor:
+    """Observer + residual filter; :meth:`plausible` once per accepted speed sample.  Pure, no clock.
+
+    Plain floats per sample (the matrices are unpacked once): 3 states, 2 outputs, ~40 multiplications."""
+
+    def __init__(self, config: ResidualConfig, nominal: NominalModel, tick: float) -> None:
+        self.config = config
+        model = physical_form(nominal)
+        Ad, Bd = discretize(model.A, np.hstack([model.B, model.G_w[:, :1], model.e[:, None]]), tick, "zoh")
+        L = observer_gain(model.A, model.C, list(config.observer_poles)) * tick
+        # discrete gain of the continuous design (Euler on the correction term: tick << 1/|pole|)
+        self._ad = tuple(tuple(float(v) for v in row) for row in Ad)
+        self._b = tuple(float(v) for v in Bd[:, 0])
+        self._g = tuple(float(v) for v in Bd[:, 1])
+        self._e = tuple(float(v) for v in Bd[:, 2])
+        self._l = tuple(tuple(float(v) for v in row) for row in L)
+        self.tick = tick
+        clutch = nominal.clutch
+        self.torque_per_pa = clutch.torque_per_newton * clutch.piston_area
+        self.kiss = clutch.spring_force / clutch.piston_area
+        self.lag = nominal.actuator.time_constant + nominal.actuator.delay
+        self._lag_a = min(1.0, tick / self.lag)
+        self._filter_a = min(1.0, config.filter_pole * tick)
+        self._bounds = (config.pump_bound_rpm * RAD_S_PER_RPM, config.turbine_bound_rpm * RAD_S_PER_RPM)
+        self.peak_rpm = [0.0, 0.0]
+        """Largest judged |residual| of pump and turbine speed since construction, RPM (calibration; not
+        cleared by :meth:`reset`)."""
+        self.reset()
+
+    def reset(self) -> None:
+        self.x: tuple[float, float, float] | None = None
+        self.r = [0.0, 0.0]
+        """Low-passed innovation of pump and turbine speed, rad/s."""
+        self.since = 0.0
+        self.applied = 0.0
+        self.judged = False
+        """Whether the last sample was judged (the observer had settled)."""
+
+    def residual_rpm(self) -> tuple[float, float]:
+        """The low-passed innovation of pump and turbine speed now, RPM (signed)."""
+        return self.r[0] / RAD_S_PER_RPM, self.r[1] / RAD_S_PER_RPM
+
+    def plausible(self, wp: float, wt: float, pressure: float, engine_torque: float, now: float) -> bool:
+        """Advance the observer by one sample of ``wp, wt`` (rad/s) under the commanded ``pressure`` (Pa)
+        and ``engine_torque`` (N·m; NaN: unknown, the observer then restarts on the measurement); False
+        when the residual is beyond its bound."""
+        if not (math.isfinite(wp) and math.isfinite(wt) and math.isfinite(pressure)):
+            self.judged = False
+            return True
+        target = max(pressure - self.kiss, 0.0) * self.torque_per_pa
+        if self.x is None or not math.isfinite(engine_torque):
+            # start (or no torque signal): initialise on the measurement, stator between pump and turbine
+            self.x = (wp, wt, 0.5 * (wp + wt))
+            self.r[0] = self.r[1] = 0.0
+            self.since = now
+            self.applied = target
+            self.judged = False
+            return True
+        # clutch torque the actuator applies: the command through the nominal lag (first order)
+        self.applied += (target - self.applied) * self._lag_a
+        u = self.applied
+        x0, x1, x2 = self.x
+        i0 = wp - x0
+        i1 = wt - x1
+        (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = self._ad
+        b, g, e = self._b, self._g, self._e
+        (l00, l01), (l10, l11), (l20, l21) = self._l
+        self.x = (
+            a00 * x0 + a01 * x1 + a02 * x2 + b[0] * u + g[0] * engine_torque + e[0] + l00 * i0 + l01 * i1,
+            a10 * x0 + a11 * x1 + a12 * x2 + b[1] * u + g[1] * engine_torque + e[1] + l10 * i0 + l11 * i1,
+            a20 * x0 + a21 * x1 + a22 * x2 + b[2] * u + g[2] * engine_torque + e[2] + l20 * i0 + l21 * i1,
+        )
+        a = self._filter_a
+        r = self.r
+        r[0] += a * (i0 - r[0])
+        r[1] += a * (i1 - r[1])
+        if now - self.since < self.config.settle - 1e-9:
+            self.judged = False
+            return True
+        self.judged = True
+        rp, rt = abs(r[0]), abs(r[1])
+        peak = self.peak_rpm
+        if rp > peak[0] * RAD_S_PER_RPM:
+            peak[0] = rp / RAD_S_PER_RPM
+        if rt > peak[1] * RAD_S_PER_RPM:
+            peak[1] = rt / RAD_S_PER_RPM
+        return rp <= self._bounds[0] and rt <= self._bounds[1]

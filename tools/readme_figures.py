@@ -1,0 +1,159 @@
+"""Print the control-quality figures the README quotes, measured afresh (lockstep, seeded).
+
+    python tools/readme_figures.py            # ~2 min on 2 cores
+    python tools/readme_figures.py --study docs/study/physical/results.csv   # + the study summary
+
+Sections: the loop margins of every design; the steady hold's low-passed error split into the firing
+band and the control band (why a 0.5 RPM target is out of reach for the metric as defined); the
+tip-in with a 30 %-weak clutch, before and after learning; the tipout recovery; the summary of the
+physical-disturbance study per condition and controller.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import sys
+from collections import defaultdict
+
+import numpy as np
+
+from tcc_tools.metrics import lowpass
+from tcc_tools.runner import RunSpec, run_closed_loop
+from tcu.controllers.slip import CONTROLLERS
+
+
+def margins() -> None:
+    from tcc_tools.margins import margins as loop_margins
+
+    print("## margins (nominal model + actuator + driveline compliance)")
+    for c in CONTROLLERS:
+        m = loop_margins(c)
+        print(
+            f"{c:6s} crossover {m.crossover_rad_s:5.1f} rad/s  PM {m.phase_margin_deg:5.1f} deg  "
+            f"GM {m.gain_margin_db:5.1f} dB"
+        )
+
+
+def steady_floor() -> None:
+    """Steady hold, no event: how much of the 5 Hz low-passed error is firing ripple let through."""
+    print("## steady hold (scenario hold, no event, seed 0): 5 Hz LP error from 2 s after entry to 8 s")
+    for c in CONTROLLERS:
+        r = run_closed_loop(RunSpec(controller=c, scenario="hold"))
+        d = r.data
+        t = d["t"]
+        err = d["pump_rpm"] - d["turbine_rpm"] - d["target_rpm"]
+        start = int(np.flatnonzero(d["mode"] == 2)[0])
+        lp = lowpass(err[start:], t[start:])
+        w = t[start:] >= t[start] + 2.0
+        x = lp[w] - lp[w].mean()
+        spec = np.fft.rfft(x)
+        f = np.fft.rfftfreq(len(x), 1e-3)
+        low = np.fft.irfft(np.where(f < 20.0, spec, 0.0), len(x))
+        high = np.fft.irfft(np.where(f >= 20.0, spec, 0.0), len(x))
+        rms = float(np.sqrt(np.mean(lp[w] ** 2)))
+        print(
+            f"{c:6s} LP RMS {rms:.2f} RPM, mean {lp[w].mean():+.2f}; of it below 20 Hz {np.sqrt(np.mean(low**2)):.2f}, "
+            f"firing band >= 20 Hz {np.sqrt(np.mean(high**2)):.2f} RPM"
+        )
+
+
+def _with_adaptation(learn: bool) -> type:
+    import dataclasses
+
+    from tcu.service import TcuCore
+
+    class Tcu(TcuCore):
+        def __init__(self, config, contract):  # type: ignore[no-untyped-def]
+            control = dataclasses.replace(config.control, adaptation=learn)
+            super().__init__(dataclasses.replace(config, control=control), contract)
+
+    return Tcu
+
+
+def tipin_weak_clutch() -> None:
+    import tcc_tools.runner as runner
+
+    print("## tip-in 30 N m / 0.2 s at 4 s, clutch 30 % weak from t = 0 (hold, seed 0): 5 Hz LP peak, RPM")
+    base = runner.TcuCore
+    events = ("friction:start=0,end=0.001,scale=0.7", "tipin")
+    for c in CONTROLLERS:
+        out = []
+        for learn in (True, False):
+            runner.TcuCore = _with_adaptation(learn)  # type: ignore[misc]
+            try:
+                m = run_closed_loop(RunSpec(controller=c, scenario="hold", disturbances=events)).metrics
+            finally:
+                runner.TcuCore = base  # type: ignore[misc]
+            out.append(m["event_peak_dev_lp_rpm"])
+        print(f"{c:6s} with adaptation {out[0]:.1f}, without {out[1]:.1f}")
+
+
+def tipout() -> None:
+    print("## tipout scenario (10 %, seed 0): slip (50 ms mean) back within 20 RPM of target after the tip-in")
+    for c in CONTROLLERS:
+        r = run_closed_loop(RunSpec(controller=c, level_pct=10.0, seed=0, scenario="tipout"))
+        d = r.data
+        n = 50
+        slip = np.convolve(d["pump_rpm"] - d["turbine_rpm"], np.ones(n) / n, mode="valid")
+        t = d["t"][n - 1 :]
+        off = np.flatnonzero((t >= 5.0) & (np.abs(slip - 50.0) >= 20.0))
+        coast = (d["t"] > 3.3) & (d["t"] < 5.0)
+        back = t[off[-1]] if off.size else 5.0
+        print(
+            f"{c:6s} coast at {d['pump_rpm'][coast].min():.0f} RPM, back at {back:.2f} s, "
+            f"fail-safe {r.metrics['failsafe_entries']}"
+        )
+
+
+def study(path: str) -> None:
+    with open(path) as fh:
+        rows = list(csv.DictReader(fh))
+    keys = ("event_peak_dev_lp_rpm", "event_recovery_s", "lockup_events", "steady_mean_rpm", "steady_rms_lp_rpm")
+    print(f"## study summary ({path}): mean over disturbances and seeds; lock-ups summed")
+    agg: dict[tuple[str, str], dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
+    for r in rows:
+        for k in keys:
+            v = float(r[k]) if r[k] not in ("", "nan") else math.nan
+            agg[(r["condition"], r["controller"])][k].append(v)
+    for (cond, c), vals in agg.items():
+        cells = []
+        for k in keys:
+            v = np.array(vals[k])
+            v = v[np.isfinite(v)]
+            cells.append(f"{k} {(v.sum() if k == 'lockup_events' else v.mean()) if len(v) else math.nan:.2f}")
+        print(f"{cond:11s} {c:6s} " + ", ".join(cells))
+    print("## unknown-torque events: I-DOBC / PI ratio of peak LP deviation and recovery, per condition")
+    for cond in dict.fromkeys(r["condition"] for r in rows):
+        for dist in ("accessory", "misfire"):
+            sel = {
+                c: [r for r in rows if r["condition"] == cond and r["disturbance"] == dist and r["controller"] == c]
+                for c in ("idobc", "pi")
+            }
+            if not all(sel.values()):
+                continue
+            peak = {c: np.mean([float(r["event_peak_dev_lp_rpm"]) for r in v]) for c, v in sel.items()}
+            rec = {c: np.mean([float(r["event_recovery_s"]) for r in v]) for c, v in sel.items()}
+            print(
+                f"{cond:11s} {dist:9s} peak {peak['idobc']:.1f}/{peak['pi']:.1f} = {peak['idobc'] / peak['pi']:.2f}, "
+                f"recovery {rec['idobc']:.2f}/{rec['pi']:.2f} s"
+            )
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--study", metavar="CSV", help="summarise a physical-study results.csv too")
+    p.add_argument("--only", choices=("margins", "steady", "tipin", "tipout", "study"), help="one section")
+    args = p.parse_args(argv)
+    sections = {"margins": margins, "steady": steady_floor, "tipin": tipin_weak_clutch, "tipout": tipout}
+    for name, fn in sections.items():
+        if args.only in (None, name):
+            fn()
+    if args.study and args.only in (None, "study"):
+        study(args.study)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
