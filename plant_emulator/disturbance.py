@@ -122,6 +122,12 @@ class ThesisDisturbance:
         self._seed = seed
         self.reset()
 
+    @property
+    def sigma(self) -> list[float]:
+        """Standard deviation of the filtered process ``p`` per channel: rad/s^2 for ``accel`` (the
+        variance of impulses of area ``a`` every ``T`` through the filter is ``a^2 / (2 omega_c T)``)."""
+        return [a / math.sqrt(2.0 * self.omega_c * self.impulse_period) for a in self._area]
+
     def reset(self) -> None:
         self._rng = np.random.default_rng(np.random.SeedSequence([self._seed, 0xD15]))
         self.process = [0.0, 0.0, 0.0]

@@ -197,6 +197,18 @@ class Plant:
         self.grade = (self._op.turbine_torque - base) / weight_term
         self.reset()
 
+    def level_size(self) -> dict[str, float]:
+        """The thesis' abstract level as the torques it puts on this plant's shafts, N·m RMS: its pump
+        channel on the engine + pump inertia, its turbine channel on the turbine *and the reflected
+        vehicle* (they share the turbine's state in (2.31)), its stator channel on the stator.  Stated so
+        that nobody reads the level as a physical disturbance (``accel`` reading)."""
+        s = self.disturbance.sigma
+        return {
+            "pump_nm_rms": self.j_pump * s[0],
+            "turbine_and_vehicle_nm_rms": (self.j_turbine + self.j_vehicle) * s[1],
+            "stator_nm_rms": self.config.model.converter.i_stator * s[2],
+        }
+
     def reset(self) -> None:
         op = self._op
         self.state = ConverterState(op.omega_p, op.omega_t, op.omega_s, op.q)

@@ -93,7 +93,25 @@ class StudySpec:
         ]
 
 
-TRACE_KEYS = ("t", "pump_rpm", "turbine_rpm", "target_rpm", "pressure_cmd_kpa", "disturbance_nm", "est_disturbance_nm")
+TRACE_KEYS = (
+    "t",
+    "pump_rpm",
+    "turbine_rpm",
+    "target_rpm",
+    "pressure_cmd_kpa",
+    "disturbance_nm",
+    "est_disturbance_nm",
+    "engine_torque_nm",
+)
+
+
+def _engine_share() -> float:
+    """Clutch-torque equivalent of 1 N·m of engine torque on the nominal slip dynamics, (1/J_p)/(1/J_p + 1/J_t):
+    the part of the plant's slip disturbance the TCU is told through ENGINE_TORQUE."""
+    from tcu.linear_model import physical_form
+
+    j = physical_form().inertias
+    return float((1.0 / j[0]) / (1.0 / j[0] + 1.0 / j[1]))
 
 
 def run_task(task: dict[str, Any]) -> dict[str, Any]:
@@ -190,13 +208,21 @@ def write_figures(results: list[dict[str, Any]], out: Path) -> list[Path]:
             axs[2].plot(t, tr["est_disturbance_nm"], lw=0.8, color=f"C{k}", label=f"{c} estimate")
             if k == 0:
                 axs[0].plot(t, tr["target_rpm"], color="k", lw=0.8, label="target")
-                axs[2].plot(t, lowpass(tr["disturbance_nm"], t), color="k", lw=1.0, label="true (5 Hz LP)")
+                # the estimates are what ENGINE_TORQUE does not explain: compare them with the truth less that
+                told = _engine_share() * tr["engine_torque_nm"]
+                axs[2].plot(
+                    t,
+                    lowpass(tr["disturbance_nm"] - told, t),
+                    color="k",
+                    lw=1.0,
+                    label="true less the engine torque (5 Hz LP)",
+                )
         axs[0].axhline(5, color="C3", ls=":", lw=0.8)
         axs[0].set_ylabel("slip [RPM] (thin: raw)")
         lo = min(-10.0, float(np.nanmin(axs[0].get_ylim())))
         axs[0].set_ylim(lo, None)
         axs[1].set_ylabel("pressure command [kPa]")
-        axs[2].set_ylabel("slip disturbance [N·m clutch eq.]")
+        axs[2].set_ylabel("slip disturbance [N·m clutch eq.]\n(PI: its integrator)")
         axs[2].set_xlabel("time [s]")
         for ax in axs:
             ax.grid(alpha=0.3)
@@ -210,6 +236,16 @@ def write_figures(results: list[dict[str, Any]], out: Path) -> list[Path]:
         plt.close(fig)
         paths.append(p)
     return paths
+
+
+def write_study_figures(spec: StudySpec, out_dir: str | Path, workers: int = 0) -> list[Path]:
+    """Only the figures (seed 0, nominal plant) of ``spec``: the runs they need, no table."""
+    tasks = [t for t in spec.tasks() if t["seed"] == 0 and t["condition"] == "nominal"]
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    with ProcessPoolExecutor(max_workers=workers or os.cpu_count() or 1) as pool:
+        results = list(pool.map(run_task, tasks))
+    return write_figures(results, out)
 
 
 def run_study(

@@ -20,7 +20,7 @@ import can
 
 from plant_emulator.events import parse_event
 from plant_emulator.faults import fault_set
-from plant_emulator.plant import PlantDivergedError
+from plant_emulator.plant import Plant, PlantDivergedError
 from plant_emulator.scenario import load_scenario
 from plant_emulator.service import EmulatorConfig, EmulatorCore
 from tcc_tools.metrics import EVENT_METRICS, event_metrics, slip_metrics, steady_metrics
@@ -208,6 +208,8 @@ def run_closed_loop(
         metrics["failsafe_reaction_ms"] = _reaction_ms(data, onset)
         metrics["frames_received_by_tcu"] = sum(tcu.rx.counts.values())
         metrics["implausible_samples"] = tcu.counters.implausible_samples
+    if spec.level_pct > 0 and isinstance(emu.plant, Plant):
+        metrics["level_size_nm_rms"] = emu.plant.level_size()
     metrics["rejected_frames"] = {c.name: n for c, n in tcu.rx.counts.items() if c.rejected and n}
     if tester is not None:
         metrics["uds"] = tester.summary()

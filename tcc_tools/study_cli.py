@@ -97,6 +97,12 @@ def cmd_run(args: argparse.Namespace) -> int:
             print(f"  {k:<20} {_fmt(m[k])}")
         for i, ev in enumerate(m.get("events", [])):
             print(f"  event {i} at {ev['onset_s']:g} s: " + ", ".join(f"{k} {_fmt(ev[k])}" for k in EVENT_METRICS))
+        size = m.get("level_size_nm_rms")
+        if size:
+            print(
+                f"  abstract level       {args.level:g} % = {size['pump_nm_rms']:.1f} N·m RMS on the pump shaft, "
+                f"{size['turbine_and_vehicle_nm_rms']:.0f} N·m RMS on turbine + vehicle (not a physical disturbance)"
+            )
         if m.get("disturbances"):
             print(f"  disturbances         {', '.join(m['disturbances'])}")
         learned = m.get("clutch_calibration")
@@ -152,6 +158,12 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         seeds=args.seeds,
         duration=args.duration or 7.0,
     )
+    if args.figures_only:
+        from tcc_tools.physical_study import write_study_figures
+
+        paths = write_study_figures(spec, args.out, workers=args.workers)
+        print(f"tcc-study: {len(paths)} figures -> {args.out}")
+        return 0
     command = "tcc-study sweep " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["sweep"] else None
     rows = run_study(spec, args.out, workers=args.workers, progress=not args.no_progress, command=command)
     print(f"tcc-study: {len(rows)} runs -> {args.out}/results.csv, table.md, event_*.png")
@@ -305,6 +317,7 @@ def build_parser() -> argparse.ArgumentParser:
     ps.add_argument("--workers", type=int, default=0, help="local processes (default: one per core)")
     ps.add_argument("--no-progress", action="store_true", help="no progress bar")
     ps.add_argument("--out", required=True, metavar="DIR", help="results.csv, table.md, figures")
+    ps.add_argument("--figures-only", action="store_true", help="only the seed-0 nominal-plant figures (no table)")
     ps.set_defaults(func=cmd_sweep)
     mg = sub.add_parser("margins", help="each controller's loop bandwidth and margins on the nominal model")
     mg.add_argument("--design", action="store_true", help="re-run the design rule the defaults come from")

@@ -303,14 +303,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         # acceptance filter from the DBC: kernel-side on SocketCAN, so a flood on other IDs costs no tick time
         bus = open_bus(args.interface, args.channel, args.bitrate, can_filters=contract.can_filters("TCU"), **fd_option)
 
+        def rejected_by_class() -> str:
+            by_class = {k.name: n for k, n in core.rx.counts.items() if k.rejected and n}
+            return f" {by_class}" if by_class else ""
+
         def summary() -> str:
             c = core.counters
             return (
                 f"state {core.state.name}, fail-safe entries {c.failsafe_entries}"
                 + (f" {c.failsafe_causes}" if c.failsafe_causes else "")
                 + f", implausible samples {c.implausible_samples}, frames received "
-                f"{sum(core.rx.counts.values())}, rejected {core.rx.rejected_total}, overruns {c.overruns}, "
-                f"send failures {c.tx_failures}"
+                f"{sum(core.rx.counts.values())}, rejected {core.rx.rejected_total}{rejected_by_class()}, "
+                f"overruns {c.overruns}, send failures {c.tx_failures}"
             )
 
         watched = WatchedTcu(core, warn_virtual=args.mode == "realtime" and type(bus).__name__ == "VirtualBus")

@@ -22,7 +22,7 @@ every fault-free run, passes 60 RPM 0.43 s after the onset.  The monitor therefo
 consequence, not its onset: it stops a lock-up held for seconds, it does not prevent the first one
 (SecOC does, by rejecting the frames).
 
-Measured (docs/reliability-benchmarks.md): 0 alarms over 200 fault-free runs; forge-ramp FAIL_SAFE 437 ms
+Measured (BENCHMARKS.md, "Reliability and security"): 0 alarms over 200 fault-free runs; forge-ramp FAIL_SAFE 437 ms
 after the onset, 0 kPa at 503 ms; ~1.7 us per sample (plain floats), tick median +2.4 us.
 """
 
@@ -38,6 +38,9 @@ from tcu.errors import ConfigError
 from tcu.linear_model import discretize, physical_form
 from tcu.params import NominalModel
 from tcu.units import RAD_S_PER_RPM
+
+GAP_TICKS = 1.5
+"""Samples further apart than this many ticks are a gap the observer does not bridge."""
 
 
 @dataclass(frozen=True)
@@ -117,6 +120,7 @@ class ResidualMonitor:
         self.applied = 0.0
         self.judged = False
         """Whether the last sample was judged (the observer had settled)."""
+        self.last_time = math.nan
 
     def residual_rpm(self) -> tuple[float, float]:
         """The low-passed innovation of pump and turbine speed now, RPM (signed)."""
@@ -130,7 +134,11 @@ class ResidualMonitor:
             self.judged = False
             return True
         target = max(pressure - self.kiss, 0.0) * self.torque_per_pa
-        if self.x is None or not math.isfinite(engine_torque):
+        # the observer is discretised for one sample per tick: across a gap (a stalled or overrunning TCU
+        # that skipped samples) its prediction is void, so it restarts on the measurement and settles again
+        gap = now - self.last_time > GAP_TICKS * self.tick
+        self.last_time = now
+        if self.x is None or gap or not math.isfinite(engine_torque):
             # start (or no torque signal): initialise on the measurement, stator between pump and turbine
             self.x = (wp, wt, 0.5 * (wp + wt))
             self.r[0] = self.r[1] = 0.0

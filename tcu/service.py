@@ -123,7 +123,7 @@ class TcuConfig:
     """SecOC keys (``--secoc-keys FILE``): authenticate the messages the DBC marks; None: E2E only."""
     residual: ResidualConfig | None = field(default_factory=ResidualConfig)
     """Residual-based plausibility (:mod:`tcu.plausibility`), judged in SLIP; on by default with the bounds
-    calibrated on the fault-free study (0 alarms there, docs/reliability-benchmarks.md); None: off."""
+    calibrated on the fault-free study (0 alarms there, BENCHMARKS.md, "Reliability and security"); None: off."""
 
     def __post_init__(self) -> None:
         if self.controller not in CONTROLLERS:  # a registered or MODULE:CLASS plug-in, or a one-line error

@@ -138,3 +138,16 @@ def test_plant_emulator_cli_refuses_bad_disturbances_before_opening_a_bus(capsys
     assert "unknown disturbance" in capsys.readouterr().err
     assert main(["--interface", "virtual", "--plant", "kfactor", "--level", "10", "--duration", "0.1"]) == 2
     assert "kfactor plant takes physical disturbances" in capsys.readouterr().err
+
+
+def test_the_abstract_level_is_stated_as_torques_on_the_shafts():
+    """3 sigma of each channel is L % of the operating speed per second (reading `accel`), applied to the
+    shaft inertias: linear in the level, and at 100 % hundreds of N·m on the turbine + vehicle."""
+    s10 = Plant(PlantConfig(level_pct=10.0)).level_size()
+    s100 = Plant(PlantConfig(level_pct=100.0)).level_size()
+    for k in s10:
+        assert s100[k] == pytest.approx(10 * s10[k])
+    plant = Plant(PlantConfig(level_pct=100.0))
+    sigma_t = plant.disturbance.sigma[1]
+    assert sigma_t == pytest.approx(plant.state.omega_t / 3.0, rel=0.05)  # 3 sigma = 100 % of the speed, per s
+    assert s100["turbine_and_vehicle_nm_rms"] > 300.0 and s100["pump_nm_rms"] < 20.0

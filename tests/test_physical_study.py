@@ -67,3 +67,12 @@ def test_cli_rejects_bad_sweep_arguments(tmp_path, capsys):
         )
         == 2
     )
+
+
+def test_figures_only_runs_just_the_seed_0_nominal_cases(tmp_path):
+    from tcc_tools.physical_study import write_study_figures
+
+    spec = StudySpec(controllers=("idobc",), disturbances=("accessory",), conditions=("nominal", "kfactor"), seeds=3)
+    paths = write_study_figures(spec, tmp_path, workers=1)
+    assert [p.name for p in paths] == ["event_accessory.png"]
+    assert not (tmp_path / "results.csv").exists()

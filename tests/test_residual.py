@@ -2,7 +2,7 @@
 alarm on fault-free runs, the monitor's per-sample arithmetic is the model's, and its configuration is
 validated.  The forge-ramp detection is in tests/attack/test_attacks.py.
 
-Calibration (docs/reliability-benchmarks.md): ``python tests/test_residual.py`` runs the whole fault-free
+Calibration (BENCHMARKS.md, "Reliability and security"): ``python tests/test_residual.py`` runs the whole fault-free
 set sequentially and prints the largest residual per run (about 8 CPU-minutes).
 """
 

@@ -1,7 +1,7 @@
 """Flood on a real SocketCAN vcan0: the TCU's acceptance filter (from the DBC, applied in the kernel)
 keeps a 0x000 flood at the bus' physical maximum (~10^4 frames/s at 500 kbit/s) out of its loop.
 
-Benchmark, not a timing assertion: the tick figures are printed (docs/reliability-benchmarks.md); the test
+Benchmark, not a timing assertion: the tick figures are printed (BENCHMARKS.md, "Reliability and security"); the test
 asserts that the TCU ran and stopped cleanly and that none of the flood reached its receiver.
 Run:  TCC_REQUIRE_VCAN=1 tools/vcan-sandbox -- .venv/bin/python -m pytest -q -m vcan tests/test_vcan_attack.py
 """
@@ -56,6 +56,23 @@ def _flood(stop: threading.Event, rate: float, sent: list[int]) -> None:
     s.close()
 
 
+def _wait_for_first_command(timeout: float = 120.0) -> None:
+    """Block until the TCU sends its first TCC_COMMAND: a SIGTERM before its handler is installed would
+    kill it (exit -15) instead of stopping it."""
+    import can
+
+    from tcu.codec import Contract
+
+    cmd_id = Contract().spec("TCC_COMMAND").frame_id
+    with can.Bus(interface="socketcan", channel="vcan0") as bus:
+        t_end = time.monotonic() + timeout
+        while time.monotonic() < t_end:
+            m = bus.recv(timeout=0.5)
+            if m is not None and m.arbitration_id == cmd_id:
+                return
+    raise AssertionError("the TCU did not start")
+
+
 def _run_tcu(seconds: float, rate: float) -> tuple[str, int]:
     stop = threading.Event()
     sent = [0]
@@ -65,7 +82,7 @@ def _run_tcu(seconds: float, rate: float) -> tuple[str, int]:
         stderr=subprocess.PIPE,
         text=True,
     )
-    time.sleep(3.0)  # Python start-up inside User-Mode Linux
+    _wait_for_first_command()  # Python start-up inside User-Mode Linux takes seconds, and varies
     flooder = threading.Thread(target=_flood, args=(stop, rate, sent), daemon=True)
     if rate > 0:
         flooder.start()

@@ -14,6 +14,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 
 import can
@@ -55,9 +56,19 @@ BUS = ["--interface", "socketcan", "--channel", "vcan0"]
 
 
 def spawn(module, *args):
-    return subprocess.Popen(
-        [sys.executable, "-m", module, *BUS, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
-    )
+    """The node as its own process; its output goes to temporary files, not pipes: a pipe nobody reads
+    until the end fills (64 KiB of `-v` lines in a stall-ridden UML run) and blocks the node's tick."""
+    out, err = tempfile.TemporaryFile("w+"), tempfile.TemporaryFile("w+")  # noqa: SIM115 -- live as long as the node
+    proc = subprocess.Popen([sys.executable, "-m", module, *BUS, *args], stdout=out, stderr=err, text=True)
+    proc.communicate = lambda timeout=None: _read_back(proc, out, err, timeout)  # type: ignore[method-assign]
+    return proc
+
+
+def _read_back(proc, out, err, timeout):
+    proc.wait(timeout=timeout)
+    out.seek(0)
+    err.seek(0)
+    return out.read(), err.read()
 
 
 def wait_for_tcu(contract, timeout=120.0):

@@ -323,7 +323,7 @@ def test_diag_reports_saturated_counters(contract):
 
 @pytest.mark.parametrize("keys", [None, KEYS], ids=["e2e", "secoc"])
 def test_fuzzed_frames_never_raise(contract, keys):
-    """10^5 random and mutated frames (10^6 in docs/reliability-benchmarks.md) into on_frame/tick."""
+    """10^5 random and mutated frames (10^6 in BENCHMARKS.md, "Reliability and security") into on_frame/tick."""
     rng = random.Random(16)
     core = TcuCore(TcuConfig(controller="pi", always_enabled=True, secoc_keys=keys), contract)
     tx = Transmitter(contract, ["SPEED_SENSORS", "ENGINE_TORQUE", "TESTER_REQUEST"], keys)
