@@ -13,8 +13,6 @@ from __future__ import annotations
 
 import csv
 import math
-import os
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -243,35 +241,23 @@ def write_study_figures(spec: StudySpec, out_dir: str | Path, workers: int = 0) 
     tasks = [t for t in spec.tasks() if t["seed"] == 0 and t["condition"] == "nominal"]
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    with ProcessPoolExecutor(max_workers=workers or os.cpu_count() or 1) as pool:
-        results = list(pool.map(run_task, tasks))
-    return write_figures(results, out)
+    from tcc_tools.sweep import map_tasks
+
+    return write_figures(map_tasks(run_task, tasks, workers, progress=False), out)
 
 
 def run_study(
     spec: StudySpec, out_dir: str | Path, workers: int = 0, progress: bool = True, command: str | None = None
 ) -> list[dict[str, Any]]:
-    from tqdm import tqdm
-
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out {out} is not a folder")
     if workers < 0:
         raise ConfigError("--workers must be >= 0 (0: one per core)")
     out.mkdir(parents=True, exist_ok=True)
-    tasks = spec.tasks()
-    results: list[dict[str, Any]] = []
-    bar = tqdm(total=len(tasks), unit="run", disable=not progress, desc="sweep")
-    if workers == 1:
-        for t in tasks:
-            results.append(run_task(t))
-            bar.update()
-    else:
-        with ProcessPoolExecutor(max_workers=workers or os.cpu_count() or 1) as pool:
-            for fut in as_completed([pool.submit(run_task, t) for t in tasks]):
-                results.append(fut.result())
-                bar.update()
-    bar.close()
+    from tcc_tools.sweep import map_tasks
+
+    results = map_tasks(run_task, spec.tasks(), workers, progress=progress)
     order = {k: i for i, k in enumerate(CONDITIONS)}
     dorder = {k: i for i, k in enumerate(STUDY_SET)}
     results.sort(

@@ -34,6 +34,7 @@ import socket
 import subprocess
 import sys
 import threading
+import time
 from collections import deque
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -259,6 +260,30 @@ def vcan_available(channel: str = "vcan0") -> bool:
         return True
     except (OSError, AttributeError):
         return False
+
+
+def require_vcan(*tools: str, channel: str = "vcan0") -> None:
+    """Module-level gate of a vcan test file: skip without ``channel`` (or a command in ``tools``, e.g.
+    can-utils' ``candump``), fail instead where ``TCC_REQUIRE_VCAN=1`` (CI inside tools/vcan-sandbox)."""
+    missing = [t for t in tools if shutil.which(t) is None]
+    if vcan_available(channel) and not missing:
+        return
+    what = channel if not vcan_available(channel) else ", ".join(missing)
+    if os.environ.get("TCC_REQUIRE_VCAN") == "1":
+        pytest.fail(f"TCC_REQUIRE_VCAN=1 but {what} is missing", pytrace=False)
+    pytest.skip(f"no {what} (run through tools/vcan-sandbox)", allow_module_level=True)
+
+
+def wait_for_frame(frame_id: int, channel: str = "vcan0", timeout: float = 120.0) -> None:
+    """Block until a frame with ``frame_id`` appears on ``channel`` (a node's Python start-up inside UML
+    takes seconds: a signal sent before its handlers are installed would kill it)."""
+    with can.Bus(interface="socketcan", channel=channel) as bus:
+        t_end = time.monotonic() + timeout
+        while time.monotonic() < t_end:
+            m = bus.recv(timeout=0.5)
+            if m is not None and m.arbitration_id == frame_id:
+                return
+    raise AssertionError(f"no frame 0x{frame_id:03X} on {channel} within {timeout:g} s")
 
 
 def _skip_without_vcan(channel: str) -> None:

@@ -17,7 +17,7 @@ from __future__ import annotations
 import csv
 import math
 import os
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
@@ -115,7 +115,16 @@ def run_task(task: dict[str, Any]) -> dict[str, Any]:
     return {"row": row, "trace": trace, "task": task}
 
 
-def _execute(tasks: list[dict[str, Any]], workers: int, scheduler: str | None, progress: bool) -> list[dict[str, Any]]:
+def map_tasks(
+    fn: Callable[[dict[str, Any]], dict[str, Any]],
+    tasks: list[dict[str, Any]],
+    workers: int = 0,
+    scheduler: str | None = None,
+    progress: bool = True,
+) -> list[dict[str, Any]]:
+    """``fn`` over ``tasks`` (each a pure function of its task) in this process (``workers=1``), local
+    processes (0: one per core) or on a Dask distributed ``scheduler``, with a progress bar; results in
+    completion order."""
     from tqdm import tqdm
 
     bar = tqdm(total=len(tasks), unit="run", disable=not progress, desc="sweep")
@@ -131,7 +140,7 @@ def _execute(tasks: list[dict[str, Any]], workers: int, scheduler: str | None, p
         except (OSError, TimeoutError, ValueError) as exc:
             raise ConfigError(f"cannot reach the Dask scheduler at {scheduler}: {exc}") from exc
         try:
-            futures = client.map(run_task, tasks, pure=True)
+            futures = client.map(fn, tasks, pure=True)
             for fut in dask_completed(futures):
                 results.append(fut.result())
                 bar.update()
@@ -139,14 +148,19 @@ def _execute(tasks: list[dict[str, Any]], workers: int, scheduler: str | None, p
             client.close()
     elif workers == 1:
         for t in tasks:
-            results.append(run_task(t))
+            results.append(fn(t))
             bar.update()
     else:
         with ProcessPoolExecutor(max_workers=workers or os.cpu_count() or 1) as pool:
-            for fut in as_completed([pool.submit(run_task, t) for t in tasks]):
+            for fut in as_completed([pool.submit(fn, t) for t in tasks]):
                 results.append(fut.result())
                 bar.update()
     bar.close()
+    return results
+
+
+def _execute(tasks: list[dict[str, Any]], workers: int, scheduler: str | None, progress: bool) -> list[dict[str, Any]]:
+    results = map_tasks(run_task, tasks, workers, scheduler, progress)
 
     def key(r: dict[str, Any]) -> tuple[Any, ...]:
         return (

@@ -20,10 +20,8 @@ slip that is not there, the clutch locks (true slip < 5 RPM 237 ms after the ons
 measured speeds stop responding to the commanded clutch torque -- the pump innovation, at most 38.8 RPM on
 every fault-free run, passes 60 RPM 0.43 s after the onset.  The monitor therefore detects the forgery's
 consequence, not its onset: it stops a lock-up held for seconds, it does not prevent the first one
-(SecOC does, by rejecting the frames).
-
-Measured (BENCHMARKS.md, "Reliability and security"): 0 alarms over 200 fault-free runs; forge-ramp FAIL_SAFE 437 ms
-after the onset, 0 kPa at 503 ms; ~1.7 us per sample (plain floats), tick median +2.4 us.
+(SecOC does, by rejecting the frames).  Calibration, detection time and cost: BENCHMARKS.md,
+"Reliability and security".
 """
 
 from __future__ import annotations

@@ -7,11 +7,8 @@ They skip without vcan0, unless TCC_REQUIRE_VCAN=1 (CI), where a missing vcan0 i
 import ast
 import itertools
 import json
-import os
 import re
-import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -19,39 +16,20 @@ import time
 import can
 import pytest
 
+from tcc_tools.pytest_plugin import require_vcan, wait_for_frame
 from tcc_tools.trace import inspect_file, read_log
 
 pytestmark = pytest.mark.vcan
 
 
-def _vcan_up() -> bool:
-    try:
-        s = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
-        s.bind(("vcan0",))
-        s.close()
-        return True
-    except (OSError, AttributeError):
-        return False
-
-
-if not _vcan_up() or shutil.which("candump") is None:
-    if os.environ.get("TCC_REQUIRE_VCAN") == "1":
-        pytest.fail("TCC_REQUIRE_VCAN=1 but vcan0 or can-utils is missing", pytrace=False)
-    pytest.skip("no vcan0 (run through tools/vcan-sandbox) or no can-utils", allow_module_level=True)
+require_vcan("candump")
 
 BUS = ["--interface", "socketcan", "--channel", "vcan0"]
 
 
 def wait_for_tcu(contract, timeout=120.0):
     """Block until the TCU sends its first command frame (Python start-up inside UML takes seconds)."""
-    cmd_id = contract.spec("TCC_COMMAND").frame_id
-    with can.Bus(interface="socketcan", channel="vcan0") as bus:
-        t_end = time.monotonic() + timeout
-        while time.monotonic() < t_end:
-            m = bus.recv(timeout=0.5)
-            if m is not None and m.arbitration_id == cmd_id:
-                return
-    raise AssertionError("the TCU did not start")
+    wait_for_frame(contract.spec("TCC_COMMAND").frame_id, timeout=timeout)
 
 
 def spawn(module, *args, **kw):

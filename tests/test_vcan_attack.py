@@ -6,7 +6,6 @@ asserts that the TCU ran and stopped cleanly and that none of the flood reached 
 Run:  TCC_REQUIRE_VCAN=1 tools/vcan-sandbox -- .venv/bin/python -m pytest -q -m vcan tests/test_vcan_attack.py
 """
 
-import os
 import re
 import signal
 import socket
@@ -18,23 +17,12 @@ import time
 
 import pytest
 
+from tcc_tools.pytest_plugin import require_vcan, wait_for_frame
+
 pytestmark = pytest.mark.vcan
 
 
-def _vcan_up() -> bool:
-    try:
-        s = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
-        s.bind(("vcan0",))
-        s.close()
-        return True
-    except (OSError, AttributeError):
-        return False
-
-
-if not _vcan_up():
-    if os.environ.get("TCC_REQUIRE_VCAN") == "1":
-        pytest.fail("TCC_REQUIRE_VCAN=1 but vcan0 is missing", pytrace=False)
-    pytest.skip("no vcan0 (run through tools/vcan-sandbox)", allow_module_level=True)
+require_vcan()
 
 
 def _flood(stop: threading.Event, rate: float, sent: list[int]) -> None:
@@ -59,18 +47,9 @@ def _flood(stop: threading.Event, rate: float, sent: list[int]) -> None:
 def _wait_for_first_command(timeout: float = 120.0) -> None:
     """Block until the TCU sends its first TCC_COMMAND: a SIGTERM before its handler is installed would
     kill it (exit -15) instead of stopping it."""
-    import can
-
     from tcu.codec import Contract
 
-    cmd_id = Contract().spec("TCC_COMMAND").frame_id
-    with can.Bus(interface="socketcan", channel="vcan0") as bus:
-        t_end = time.monotonic() + timeout
-        while time.monotonic() < t_end:
-            m = bus.recv(timeout=0.5)
-            if m is not None and m.arbitration_id == cmd_id:
-                return
-    raise AssertionError("the TCU did not start")
+    wait_for_frame(Contract().spec("TCC_COMMAND").frame_id, timeout=timeout)
 
 
 def _run_tcu(seconds: float, rate: float) -> tuple[str, int]:

@@ -8,10 +8,7 @@ They skip without vcan0, unless TCC_REQUIRE_VCAN=1 (CI), where a missing vcan0 i
 """
 
 import itertools
-import os
-import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -19,35 +16,18 @@ import time
 import can
 import pytest
 
+from tcc_tools.pytest_plugin import require_vcan, wait_for_frame
+
 pytestmark = pytest.mark.vcan
 
 
-def _vcan_up() -> bool:
-    try:
-        s = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
-        s.bind(("vcan0",))
-        s.close()
-        return True
-    except (OSError, AttributeError):
-        return False
-
-
-if not _vcan_up() or shutil.which("canplayer") is None:
-    if os.environ.get("TCC_REQUIRE_VCAN") == "1":
-        pytest.fail("TCC_REQUIRE_VCAN=1 but vcan0 or can-utils is missing", pytrace=False)
-    pytest.skip("no vcan0 (run through tools/vcan-sandbox) or no can-utils", allow_module_level=True)
+require_vcan("canplayer")
 
 BUS = ["--interface", "socketcan", "--channel", "vcan0"]
 
 
 def wait_for_id(frame_id, timeout=120.0):
-    with can.Bus(interface="socketcan", channel="vcan0") as bus:
-        t_end = time.monotonic() + timeout
-        while time.monotonic() < t_end:
-            m = bus.recv(timeout=0.5)
-            if m is not None and m.arbitration_id == frame_id:
-                return
-    raise AssertionError(f"no frame 0x{frame_id:03X} on vcan0")
+    wait_for_frame(frame_id, timeout=timeout)
 
 
 @pytest.fixture(scope="module")
