@@ -53,7 +53,7 @@ from plant_emulator.engine import Engine, EngineParams
 from plant_emulator.hydraulics import HydraulicParams, Hydraulics
 from plant_emulator.inputs import NO_INPUTS, PlantInputs
 from plant_emulator.plant import PlantDivergedError, PlantTruth
-from plant_emulator.reluctor import ReluctorParams, ReluctorSensor
+from plant_emulator.reluctor import ReluctorParams, ReluctorSensor, prime_sensors
 from tcu.errors import ConfigError
 from tcu.linear_model import physical_form
 from tcu.params import NominalModel, _param, _Validated
@@ -421,7 +421,7 @@ class KFactorPlant:
         self.speed_target = op.omega_t
         self.engine_mean = op.pump_torque
         self._driver_integral = op.pump_torque
-        self._prime_sensors()
+        prime_sensors(self.pump_sensor, self.turbine_sensor, self.state.omega_p, self.state.omega_t)
         self.truth = PlantTruth(
             omega_p=op.omega_p,
             omega_t=op.omega_t,
@@ -431,14 +431,6 @@ class KFactorPlant:
             measured_pump=self.pump_sensor.sample(0.0),
             measured_turbine=self.turbine_sensor.sample(0.0),
         )
-
-    def _prime_sensors(self) -> None:
-        """Spin the tone wheels up over one turbine revolution so they report from the first sample."""
-        st = self.state
-        t0 = -2.0 * math.pi / max(st.omega_t, 1.0) * 1.05
-        for sensor, w in ((self.pump_sensor, st.omega_p), (self.turbine_sensor, st.omega_t)):
-            sensor.reset(angle=w * t0, time=t0)
-            sensor.advance(t0, w * t0, w, 0.0, 0.0, w)
 
     def driver_torque(self, dt: float) -> float:
         """Slow speed-holding driver: PI on vehicle speed with the configured time constant, N m."""

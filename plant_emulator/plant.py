@@ -20,7 +20,7 @@ from plant_emulator.disturbance import ThesisDisturbance
 from plant_emulator.engine import Engine, EngineParams
 from plant_emulator.hydraulics import HydraulicParams, Hydraulics
 from plant_emulator.inputs import NO_INPUTS, PlantInputs
-from plant_emulator.reluctor import ReluctorParams, ReluctorSensor
+from plant_emulator.reluctor import ReluctorParams, ReluctorSensor, prime_sensors
 from plant_emulator.torque_converter import ConverterState, TorqueConverter, steady_point
 from tcu.errors import ConfigError, TccError
 from tcu.linear_model import physical_form
@@ -228,16 +228,7 @@ class Plant:
         self.truth = PlantTruth(
             omega_p=op.omega_p, omega_t=op.omega_t, omega_s=op.omega_s, flow=op.q, engine_mean_torque=op.pump_torque
         )
-        # spin the sensors up over one revolution so they report from the first sample
-        self._prime_sensors()
-
-    def _prime_sensors(self) -> None:
-        st = self.state
-        t_prime = 2.0 * math.pi / max(st.omega_t, 1.0) * 1.05
-        t0 = -t_prime
-        for sensor, w in ((self.pump_sensor, st.omega_p), (self.turbine_sensor, st.omega_t)):
-            sensor.reset(angle=w * t0, time=t0)
-            sensor.advance(t0, w * t0, w, 0.0, 0.0, w)
+        prime_sensors(self.pump_sensor, self.turbine_sensor, self.state.omega_p, self.state.omega_t)
 
     def driver_torque(self, dt: float) -> float:
         """Slow speed-holding driver: PI on turbine speed with the configured time constant."""

@@ -182,3 +182,12 @@ class ReluctorSensor:
             self._times.clear()
             self._angles.clear()
         return self.speed
+
+
+def prime_sensors(pump: ReluctorSensor, turbine: ReluctorSensor, omega_p: float, omega_t: float) -> None:
+    """Spin both tone wheels up at constant speed (rad/s) over one turbine revolution ending at t = 0,
+    so they report a speed from the first sample instead of waiting for edges."""
+    t0 = -2.0 * math.pi / max(omega_t, 1.0) * 1.05
+    for sensor, w in ((pump, omega_p), (turbine, omega_t)):
+        sensor.reset(angle=w * t0, time=t0)
+        sensor.advance(t0, w * t0, w, 0.0, 0.0, w)
