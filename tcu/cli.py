@@ -276,7 +276,7 @@ def load_calibration(path: str | None, controller: str) -> Calibration | None:
         raise ConfigError(f"--calibration {path}: folder {p.parent} does not exist")
     stage = make_slip_controller(controller).stage
     nominal = Calibration(stage.nominal_gain, stage.nominal_stroke)
-    return Calibration.load(p, nominal, (0.5, 1.6)) if p.exists() else None
+    return Calibration.load(p, nominal) if p.exists() else None
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -1,5 +1,6 @@
-"""Clutch adaptation (pure object): converges to a known gain, stays bounded without excitation, freezes
-when told not to learn; the calibration file; the learned gain reaches the output stage in closed loop."""
+"""Clutch adaptation (pure object): the level converges at one pressure, the slope only on moves the
+known engine torque causes (not on an unknown load), both bounded, frozen when told not to learn; the
+calibration file; the learned calibration reaches the output stage in closed loop."""
 
 import math
 
@@ -8,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from tcu.controllers.adaptation import Calibration, ClutchAdaptation
+from tcu.controllers.adaptation import GAIN_BAND, KISS_BAND, Calibration, ClutchAdaptation
 from tcu.converter import CapacityMap
 from tcu.errors import ConfigError
 from tcu.params import NominalModel
@@ -16,74 +17,139 @@ from tcu.params import NominalModel
 RPM = math.pi / 30
 NOMINAL = NominalModel()
 NOM = Calibration(6.0e-4, 50e3)
+WP, WT = 1450 * RPM, 1410 * RPM
 
 
 def _adaptation():
     return ClutchAdaptation(NOM, CapacityMap(NOMINAL.converter), NOMINAL.pump_side_inertia)
 
 
-def _drive(ad, true_gain, seconds, learn=True, seed=0, pressure=lambda t: 1.5e5):
-    """Steady slip: the engine torque is what the pump's fluid torque plus the *true* clutch torque need."""
+def _line(cal, p):
+    return cal.torque_per_pa * (p - cal.kiss_pa)
+
+
+def _drive(ad, true, seconds, learn=True, seed=0, clutch_torque=lambda t: 60.0, unknown=lambda t: 0.0):
+    """Steady slip on a clutch ``true``: the clutch transmits ``clutch_torque(t)`` N·m at the pressure that
+    needs; the engine supplies it, the pump's fluid torque and ``unknown(t)`` (a load nobody reports, the
+    ENGINE_TORQUE signal does not carry it)."""
     rng = np.random.default_rng(seed)
-    wp, wt = 1450 * RPM, 1410 * RPM
-    fluid = ad.map.pump_torque(wp, wt)
+    fluid = ad.map.pump_torque(WP, WT)
     for k in range(round(seconds / 1e-3)):
-        p = pressure(k * 1e-3)
-        te = fluid + true_gain * (p - NOM.kiss_pa) + rng.normal(0.0, 1.0)
-        ad.step(wp + rng.normal(0.0, 0.02), wt, te, p, 1e-3, learn)
+        t = k * 1e-3
+        tc = clutch_torque(t)
+        p = true.kiss_pa + tc / true.torque_per_pa
+        te = fluid + tc - unknown(t) + rng.normal(0.0, 1.0)
+        ad.step(WP + rng.normal(0.0, 0.02), WT, te, p, 1e-3, learn)
     return ad.calibration
 
 
-@settings(max_examples=12, deadline=None)
+def _tipins(t):
+    """Known torque moves: 60 N·m with +-25 N·m steps every 0.5 s."""
+    return 60.0 + (25.0 if int(t / 0.5) % 2 else -25.0) * (t > 0.5)
+
+
+@settings(max_examples=10, deadline=None)
+@given(st.floats(0.65, 1.45), st.floats(0.7, 1.4), st.integers(0, 10_000))
+def test_the_level_converges_at_one_pressure_and_the_slope_stays(gain_ratio, kiss_ratio, seed):
+    true = Calibration(gain_ratio * NOM.torque_per_pa, kiss_ratio * NOM.kiss_pa)
+    p = true.kiss_pa + 60.0 / true.torque_per_pa
+    cal = _drive(_adaptation(), true, 4.0, seed=seed)
+    assert _line(cal, p) == pytest.approx(60.0, abs=1.0)
+    assert cal.torque_per_pa == NOM.torque_per_pa  # one pressure: no evidence of the slope
+
+
+@settings(max_examples=8, deadline=None)
 @given(st.floats(0.65, 1.45), st.integers(0, 10_000))
-def test_converges_to_the_true_gain(ratio, seed):
-    cal = _drive(_adaptation(), ratio * NOM.torque_per_pa, 3.0, seed=seed)
-    assert cal.torque_per_pa == pytest.approx(ratio * NOM.torque_per_pa, rel=0.03)
-    assert cal.kiss_pa == NOM.kiss_pa  # not fitted online (see the module docstring)
+def test_the_slope_converges_on_known_torque_moves(gain_ratio, seed):
+    true = Calibration(gain_ratio * NOM.torque_per_pa, NOM.kiss_pa)
+    ad = _adaptation()
+    cal = _drive(ad, true, 10.0, seed=seed, clutch_torque=_tipins)
+    assert cal.torque_per_pa == pytest.approx(true.torque_per_pa, rel=0.05)
+    assert ad.slope_updates > 0
+
+
+def test_an_unknown_load_moves_the_level_not_the_slope():
+    """The pressure moves (the clutch carries 15 N·m less) with the reported engine torque constant."""
+    ad = _adaptation()
+    load = lambda t: 15.0 * (t > 2.0)  # noqa: E731
+    cal = _drive(ad, NOM, 6.0, clutch_torque=lambda t: 60.0 - load(t), unknown=load)
+    assert cal.torque_per_pa == NOM.torque_per_pa
+    assert ad.slope_updates == 0
+    assert cal.kiss_pa != NOM.kiss_pa  # the apparent kiss carries the load
 
 
 def test_frozen_when_not_learning_and_when_the_torque_signal_is_invalid():
     ad = _adaptation()
-    assert _drive(ad, 0.7 * NOM.torque_per_pa, 1.0, learn=False) == NOM
+    assert _drive(ad, Calibration(0.7 * NOM.torque_per_pa, NOM.kiss_pa), 1.0, learn=False) == NOM
     ad.step(150.0, 148.0, math.nan, 1.5e5, 1e-3, True)
     assert ad.calibration == NOM
 
 
-def test_stays_within_its_band_whatever_the_data():
+def test_the_level_moves_in_small_steps():
     ad = _adaptation()
-    cal = _drive(ad, 5.0 * NOM.torque_per_pa, 3.0)
-    assert cal.torque_per_pa == pytest.approx(ad.band[1] * NOM.torque_per_pa)
-    cal = _drive(ad, 0.0, 6.0)
-    assert cal.torque_per_pa == pytest.approx(ad.band[0] * NOM.torque_per_pa)
+    before = ad.offset
+    _drive(ad, Calibration(NOM.torque_per_pa, 2.0 * NOM.kiss_pa), 0.1)
+    assert abs(ad.offset - before) <= ad.level_rate * 0.1 + 1e-9
 
 
-def test_no_excitation_no_drift():
-    """Exactly the nominal clutch and a constant pressure: the estimate stays at the nominal."""
-    cal = _drive(_adaptation(), NOM.torque_per_pa, 5.0)
-    assert cal.torque_per_pa == pytest.approx(NOM.torque_per_pa, rel=0.01)
+@settings(max_examples=10, deadline=None)
+@given(st.floats(0.2, 5.0), st.floats(0.2, 4.0), st.floats(-0.8, 0.8), st.floats(-200.0, 200.0))
+def test_stays_within_its_bands_whatever_the_data(gain_ratio, kiss_ratio, correlated, offset):
+    """Any clutch, an unreported load that moves with the known torque and a standing one: bounded."""
+    true = Calibration(gain_ratio * NOM.torque_per_pa, kiss_ratio * NOM.kiss_pa)
+    ad = _adaptation()
+    cal = _drive(ad, true, 6.0, clutch_torque=_tipins, unknown=lambda t: offset + correlated * (_tipins(t) - 60.0))
+    assert GAIN_BAND[0] * NOM.torque_per_pa <= cal.torque_per_pa <= GAIN_BAND[1] * NOM.torque_per_pa
+    assert KISS_BAND[0] * NOM.kiss_pa <= cal.kiss_pa <= KISS_BAND[1] * NOM.kiss_pa
+
+
+def test_no_error_no_drift():
+    """Exactly the nominal clutch, known torque moves included: the estimate stays at the nominal."""
+    cal = _drive(_adaptation(), NOM, 6.0, clutch_torque=_tipins)
+    assert cal.torque_per_pa == pytest.approx(NOM.torque_per_pa, rel=0.02)
+    assert cal.kiss_pa == pytest.approx(NOM.kiss_pa, rel=0.03)
 
 
 def test_calibration_file_round_trip_and_errors(tmp_path):
     path = tmp_path / "cal.json"
-    assert Calibration.load(path, NOM, (0.5, 1.6)) == NOM  # no file yet: the nominal
-    Calibration(4.2e-4, 55e3, 1234).save(path)
-    assert Calibration.load(path, NOM, (0.5, 1.6)) == Calibration(4.2e-4, 55e3, 1234)
+    assert Calibration.load(path, NOM) == NOM  # no file yet: the nominal
+    Calibration(4.2e-4, 95e3, 1234).save(path)
+    assert Calibration.load(path, NOM) == Calibration(4.2e-4, 95e3, 1234)
     path.write_text('{"torque_per_pa": 1.0, "kiss_kpa": 50}')
-    with pytest.raises(ConfigError, match="outside"):
-        Calibration.load(path, NOM, (0.5, 1.6))
+    with pytest.raises(ConfigError, match=r"torque_per_pa .* outside"):
+        Calibration.load(path, NOM)
+    path.write_text('{"torque_per_pa": 6e-4, "kiss_kpa": 500}')
+    with pytest.raises(ConfigError, match=r"kiss .* outside"):
+        Calibration.load(path, NOM)
     path.write_bytes(b"\x00\xff garbage")
     with pytest.raises(ConfigError, match="not a tcc-hil calibration"):
-        Calibration.load(path, NOM, (0.5, 1.6))
+        Calibration.load(path, NOM)
 
 
-def test_closed_loop_learns_a_weak_clutch_and_the_cli_stores_it(tmp_path, capsys):
+def test_closed_loop_learns_a_weak_clutch_from_a_tipin_and_the_cli_stores_it(tmp_path, capsys):
     from tcc_tools.study_cli import main
 
     cal = tmp_path / "clutch.json"
-    args = ["run", "--scenario", "hold", "--duration", "5", "--disturbance", "friction:start=0,end=0.001,scale=0.7"]
+    weak = ["--disturbance", "friction:start=0,end=0.001,scale=0.7"]
+    args = ["run", "--scenario", "hold", "--duration", "7", *weak, "--disturbance", "tipin"]
     assert main([*args, "--calibration", str(cal)]) == 0
-    learned = Calibration.load(cal, NOM, (0.5, 1.6))
-    assert learned.torque_per_pa == pytest.approx(0.7 * NOM.torque_per_pa, rel=0.05)
+    learned = Calibration.load(cal, NOM)
+    assert learned.torque_per_pa == pytest.approx(0.7 * NOM.torque_per_pa, rel=0.06)
     assert learned.updates > 1000
     assert "clutch calibration" in capsys.readouterr().out
     assert main([*args, "--calibration", str(tmp_path / "missing" / "c.json")]) == 2
+
+
+def test_closed_loop_without_a_known_torque_move_learns_the_level_only(tmp_path):
+    """A held slip on the weak clutch: the line's torque where the clutch runs is learned (the apparent
+    kiss point moves), the slope stays nominal."""
+    from tcc_tools.runner import RunSpec, run_closed_loop
+
+    res = run_closed_loop(
+        RunSpec(scenario="hold", duration=5.0, disturbances=("friction:start=0,end=0.001,scale=0.7",)),
+        keep_nodes=True,
+    )
+    assert res.tcu is not None
+    learned = res.tcu.calibration
+    assert learned.torque_per_pa == pytest.approx(NOM.torque_per_pa, rel=0.02)
+    assert learned.kiss_pa > 1.1 * NOM.kiss_pa

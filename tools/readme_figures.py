@@ -5,8 +5,8 @@
 
 Sections: the loop margins of every design; the steady hold's low-passed error split into the firing
 band and the control band (why a 0.5 RPM target is out of reach for the metric as defined); the
-tip-in with a 30 %-weak clutch, before and after learning; the tipout recovery; the summary of the
-physical-disturbance study per condition and controller.
+tip-in with a 30 %-weak clutch on the first drive, from a stored calibration and without learning;
+the tipout recovery; the summary of the physical-disturbance study per condition and controller.
 """
 
 from __future__ import annotations
@@ -22,6 +22,10 @@ import numpy as np
 from tcc_tools.metrics import lowpass
 from tcc_tools.runner import RunSpec, run_closed_loop
 from tcu.controllers.slip import CONTROLLERS
+from tcu.params import ClutchParams
+
+NOMINAL_GAIN = ClutchParams().torque_per_newton * ClutchParams().piston_area
+"""N·m/Pa above the kiss point: the TCU's nominal clutch."""
 
 
 def margins() -> None:
@@ -73,21 +77,34 @@ def _with_adaptation(learn: bool) -> type:
 
 
 def tipin_weak_clutch() -> None:
+    """The tip-in on a 30 %-weak clutch: on the first drive (the slope is not identifiable in a held slip,
+    only the level is learned before the event), from the calibration a previous drive with a tip-in and a
+    tip-out stored, and without adaptation."""
     import tcc_tools.runner as runner
 
     print("## tip-in 30 N m / 0.2 s at 4 s, clutch 30 % weak from t = 0 (hold, seed 0): 5 Hz LP peak, RPM")
     base = runner.TcuCore
-    events = ("friction:start=0,end=0.001,scale=0.7", "tipin")
+    weak = "friction:start=0,end=0.001,scale=0.7"
+    events = (weak, "tipin")
     for c in CONTROLLERS:
-        out = []
-        for learn in (True, False):
-            runner.TcuCore = _with_adaptation(learn)  # type: ignore[misc]
-            try:
-                m = run_closed_loop(RunSpec(controller=c, scenario="hold", disturbances=events)).metrics
-            finally:
-                runner.TcuCore = base  # type: ignore[misc]
-            out.append(m["event_peak_dev_lp_rpm"])
-        print(f"{c:6s} with adaptation {out[0]:.1f}, without {out[1]:.1f}")
+        learning = RunSpec(
+            controller=c, scenario="hold", duration=10.0, disturbances=(weak, "tipin:at=4", "tipout:at=7")
+        )
+        stored = run_closed_loop(learning, keep_nodes=True).tcu
+        assert stored is not None
+        cal = stored.calibration
+        first = run_closed_loop(RunSpec(controller=c, scenario="hold", disturbances=events)).metrics
+        after = run_closed_loop(RunSpec(controller=c, scenario="hold", disturbances=events, calibration=cal)).metrics
+        runner.TcuCore = _with_adaptation(False)  # type: ignore[misc]
+        try:
+            off = run_closed_loop(RunSpec(controller=c, scenario="hold", disturbances=events)).metrics
+        finally:
+            runner.TcuCore = base  # type: ignore[misc]
+        print(
+            f"{c:6s} first drive {first['event_peak_dev_lp_rpm']:.1f}, from the stored calibration "
+            f"{after['event_peak_dev_lp_rpm']:.1f} (gain {100 * (cal.torque_per_pa / NOMINAL_GAIN - 1):+.0f} %, "
+            f"kiss {cal.kiss_pa / 1e3:.1f} kPa), without adaptation {off['event_peak_dev_lp_rpm']:.1f}"
+        )
 
 
 def tipout() -> None:

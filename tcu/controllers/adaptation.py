@@ -1,26 +1,37 @@
-"""Online clutch calibration: the clutch's torque per pressure, learned in a held slip.
+"""Online clutch calibration: the clutch's torque-pressure line, learned in a held slip.
 
 The TCU converts a torque request to pressure with (2.5), ``T = k (p - p_kiss)``; ``k = mu n r A``
-varies by 20-30 % with lining temperature, ageing and part tolerance, and nothing in the thesis' designs
-learns it.  As production TCUs adapt their clutch tables, the torque balance of the pump shaft gives the
-clutch torque actually transmitted while the clutch slips,
+varies by 20-30 % with lining temperature, ageing and part tolerance, ``p_kiss = F_s / A`` with the
+return spring, and nothing in the thesis' designs learns either.  As production TCUs adapt their clutch
+tables, the torque balance of the pump shaft gives the clutch torque actually transmitted while the
+clutch slips,
 
     T_c = T_engine - T_pump(omega_p, omega_t) - J_p omega_p'                     (2.6) with T_p = 0
 
-(``T_engine`` from ENGINE_TORQUE, ``T_pump`` from the TCU's K-factor map, ``J_p`` nominal), and a
-recursive least-squares fit of ``T_c = theta (p - p_kiss) / p_ref`` on the predicted applied pressure
-gives ``k = theta / p_ref``.  All four signals pass the same low-pass, so the firing pulses and the
-signals' different lags do not enter the regression.
+(``T_engine`` from ENGINE_TORQUE, ``T_pump`` from the TCU's K-factor map, ``J_p`` nominal; all four
+signals pass the same low-pass, so the firing pulses and the signals' different lags do not enter).
 
-The kiss point is not fitted online: a held slip excites one pressure level, where ``k`` and ``p_kiss``
-trade off exactly and a two-parameter fit drifts along that line; it comes from the calibration file
-(learned at several pressures, e.g. end of line), and the output stage's band below the nominal kiss
-point covers its tolerance.  An unreported load on the pump shaft (an A/C compressor, a misfire) is
-indistinguishable from clutch torque in this balance and is learned as gain: the band bounds it.
+Two parameters, learned from different evidence:
 
-The fit is a Kalman filter on a random-walk parameter (the calibration drifts over ``forgetting_time``)
-whose variance is capped at its prior, learning only when the shell says so (held slip, no saturation,
-no fault, valid engine torque), clipped to a band around the nominal.  Pure object: ``step`` takes dt.
+* the **level** -- the line's torque at the pressure the clutch runs at -- from every sample of a held
+  slip (a scalar Kalman filter on ``k p_kiss``): it is what a held slip measures;
+* the **slope** ``k`` only from the pressure moves that the *known* engine torque causes (a tip-in):
+  an instrumental-variable fit with ENGINE_TORQUE as the instrument.
+
+A held slip excites one pressure, where a gain and an offset fit the balance equally well, and every
+unreported torque on the pump shaft (an A/C compressor, a misfire, the K-factor map's error, an
+ENGINE_TORQUE bias) is additive: learned as gain it scales the loop gain and can use up the 6 dB gain
+margin, learned as level it leaves the loop gain alone.  A pressure move with no engine-torque change is
+the controller answering an unknown load, not evidence of the slope, so it only moves the level.  The
+kiss pressure reported is therefore the *apparent* one (it absorbs those additive errors); the output
+stage keeps its floors at the nominal kiss point.  An engine governor that answers an unreported load
+moves ENGINE_TORQUE too; that biases the slope upwards (less pressure per N·m: a slower loop, the safe
+side), and the band bounds it.
+
+Both are bounded (``band``, ``kiss_band``, relative to the nominal), learn only when the shell says so
+(held slip, no saturation, no fault, valid engine torque), move the level by at most ``level_rate``
+N·m/s (a jump of the calibration is a torque step inside the loop), and relax towards their prior
+variance over ``forgetting_time`` (the calibration drifts).  Pure object: ``step`` takes dt.
 """
 
 from __future__ import annotations
@@ -33,8 +44,12 @@ from pathlib import Path
 from tcu.converter import CapacityMap
 from tcu.errors import ConfigError
 
-P_REF = 1e5
-"""Pa: the regression's pressure scale, so that both parameters are in N·m."""
+GAIN_BAND = (0.5, 1.6)
+"""Learned torque per Pa, relative to the nominal: wider than a lining's 20-30 % so the bound only
+catches a wrong fit."""
+KISS_BAND = (0.0, 3.0)
+"""Learned (apparent) kiss pressure, relative to the nominal: the kiss point's tolerance plus the
+additive torque errors at the operating point, up to about 60 N·m on the nominal clutch."""
 
 
 @dataclass(frozen=True)
@@ -55,9 +70,15 @@ class Calibration:
         )
 
     @classmethod
-    def load(cls, path: str | Path, nominal: Calibration, band: tuple[float, float]) -> Calibration:
-        """Read a calibration file; a missing file gives ``nominal``.  Values outside ``band`` (relative
-        to nominal) are a :class:`ConfigError`."""
+    def load(
+        cls,
+        path: str | Path,
+        nominal: Calibration,
+        band: tuple[float, float] = GAIN_BAND,
+        kiss_band: tuple[float, float] = KISS_BAND,
+    ) -> Calibration:
+        """Read a calibration file; a missing file gives ``nominal``.  A gain outside ``band`` or a kiss
+        pressure outside ``kiss_band`` (both relative to nominal) is a :class:`ConfigError`."""
         p = Path(path)
         if not p.exists():
             return nominal
@@ -68,10 +89,9 @@ class Calibration:
             raise ConfigError(
                 f"calibration file {p}: not a tcc-hil calibration ({type(exc).__name__}: {exc})"
             ) from None
-        lo, hi = band
-        for name, v, v0 in (
-            ("torque_per_pa", cal.torque_per_pa, nominal.torque_per_pa),
-            ("kiss", cal.kiss_pa, nominal.kiss_pa),
+        for name, v, v0, (lo, hi) in (
+            ("torque_per_pa", cal.torque_per_pa, nominal.torque_per_pa, band),
+            ("kiss", cal.kiss_pa, nominal.kiss_pa, kiss_band),
         ):
             if not (math.isfinite(v) and lo * v0 <= v <= hi * v0):
                 raise ConfigError(f"calibration file {p}: {name} = {v:g} is outside {lo:g}..{hi:g} x nominal")
@@ -98,7 +118,7 @@ class _Lp:
 
 
 class ClutchAdaptation:
-    """RLS on the pump shaft's torque balance (see the module docstring)."""
+    """Level and slope of the clutch's torque-pressure line (see the module docstring)."""
 
     def __init__(
         self,
@@ -111,10 +131,16 @@ class ClutchAdaptation:
         gain_sigma: float = 0.3,
         kiss_sigma: float = 0.2,
         noise_nm: float = 2.0,
-        band: tuple[float, float] = (0.5, 1.6),
+        band: tuple[float, float] = GAIN_BAND,
+        kiss_band: tuple[float, float] = KISS_BAND,
+        slope_filter_hz: float = 0.3,
+        slope_torque_step: float = 3.0,
+        level_rate: float = 20.0,
     ) -> None:
         if not (forgetting_time > 0 and filter_hz > 0 and noise_nm > 0 and 0 < band[0] < 1 < band[1]):
             raise ConfigError("clutch adaptation: forgetting time, filter, noise must be > 0 and band around 1")
+        if not (0 <= kiss_band[0] < 1 < kiss_band[1] and 0 < slope_filter_hz < filter_hz):
+            raise ConfigError("clutch adaptation: kiss band around 1, slope filter within 0..filter_hz")
         self.nominal = nominal
         self.map = capacity_map
         self.j_pump = pump_inertia
@@ -122,21 +148,32 @@ class ClutchAdaptation:
         self.forgetting_time = forgetting_time
         self.noise_var = noise_nm**2
         self.band = band
-        t1 = nominal.torque_per_pa * P_REF
-        t2 = nominal.torque_per_pa * nominal.kiss_pa
-        self._p0 = ((gain_sigma * t1) ** 2, (kiss_sigma * t2) ** 2)
+        self.kiss_band = kiss_band
+        self.slow_w = 2.0 * math.pi * slope_filter_hz
+        self.slope_torque_step = slope_torque_step
+        self.level_rate = level_rate
+        self._level_var0 = (kiss_sigma * nominal.torque_per_pa * nominal.kiss_pa) ** 2
+        """Prior variance of the level ``k p_kiss``, N·m²."""
+        self._slope_var0 = (gain_sigma * nominal.torque_per_pa) ** 2
+        """Prior variance of the slope, (N·m/Pa)²."""
         self._filters = [_Lp(self.wc) for _ in range(4)]  # engine torque, pump torque, omega_p, pressure
         self.calibration = nominal
         self.reset(nominal)
 
     def reset(self, calibration: Calibration | None = None) -> None:
-        """Start from ``calibration`` (default: the current one) with the prior covariance."""
+        """Start from ``calibration`` (default: the current one) with the prior variances."""
         cal = calibration or self.calibration
         self.calibration = cal
-        self.theta = [cal.torque_per_pa * P_REF, cal.torque_per_pa * cal.kiss_pa]
-        self.P = [[self._p0[0], 0.0], [0.0, self._p0[1]]]
+        self.slope = cal.torque_per_pa
+        self.offset = cal.torque_per_pa * cal.kiss_pa
+        """``k p_kiss``, N·m: the line is ``T = slope p - offset``."""
+        self.level_var = self._level_var0
+        self.slope_info = self.noise_var / self._slope_var0
+        """Information on the slope, Pa^2 (N·m² of noise per (N·m/Pa)² of variance)."""
         self.updates = cal.updates
+        self.slope_updates = 0
         self.residual = 0.0
+        self._slow = [math.nan, math.nan, math.nan]
         for f in self._filters:
             f.y = math.nan
 
@@ -155,31 +192,68 @@ class ClutchAdaptation:
         tp = f_tp.step(self.map.pump_torque(omega_p, omega_t), dt)
         wp = f_wp.step(omega_p, dt)
         p = f_p.step(pressure, dt)
-        if not learn or wp_prev != wp_prev:
+        if not learn or wp_prev != wp_prev or p <= self.nominal.kiss_pa:
             return self.calibration
         torque = te - tp - self.j_pump * (wp - wp_prev) / dt  # (2.6) solved for the clutch torque
-        th = self.theta
-        phi = (p - self.calibration.kiss_pa) / P_REF
-        if phi <= 0.0:
-            return self.calibration
-        err = torque - phi * th[0]
+        # the level: T = slope p - offset, a scalar Kalman update of the offset on a random walk whose
+        # variance relaxes to the prior over the forgetting time
+        err = torque - (self.slope * p - self.offset)
         self.residual = err
-        P = self.P[0][0]
-        k = P * phi / (self.noise_var + phi * P * phi)
-        th[0] += k * err
-        # random-walk parameter model: the variance grows by P0 dt / T_drift and is capped at the prior
-        self.P[0][0] = min(P - k * phi * P + self._p0[0] * dt / self.forgetting_time, self._p0[0])
+        relax = dt / self.forgetting_time
+        var = self.level_var + (self._level_var0 - self.level_var) * relax
+        gain = var / (var + self.noise_var)
+        step = self.level_rate * dt  # small steps: a jump of the calibration is a torque step in the loop
+        self.offset -= min(max(gain * err, -step), step)
+        self.level_var = (1.0 - gain) * var
+        self._learn_slope(p, torque, te, dt)
         self._clip()
         self.updates += 1
-        gain = th[0] / P_REF
-        self.calibration = Calibration(gain, self.calibration.kiss_pa, self.updates)
+        self.calibration = Calibration(self.slope, self.offset / self.slope, self.updates)
         return self.calibration
 
-    def _clip(self) -> None:
+    def _learn_slope(self, p: float, torque: float, te: float, dt: float) -> None:
+        """Instrumental-variable fit of the slope on the moves the known engine torque causes.
+
+        Deviations from slow means: ``x`` the pressure's, ``y`` the balance torque's and, as the
+        instrument, ``z`` the reported engine torque's (divided by the nominal slope, so it is in Pa).
+        ``y = k x`` whatever moved the pressure, but an unreported load moves ``x`` and ``y`` apart without
+        moving ``z``, so ``k = sum(z y) / sum(z x)`` is not biased by it where least squares would be.  An
+        engine that answers an unreported load (an idle or speed governor) moves ``z`` without ``x``: only
+        samples where the pressure moved as the engine torque asks (``x / z`` within the gain band) count.  The
+        update is the recursive form, each sample weighted per correlation time of the filtered signals,
+        from the prior's information."""
+        a = math.exp(-self.slow_w * dt)
+        for i, v in enumerate((p, torque, te)):
+            m = self._slow[i]
+            self._slow[i] = v if m != m else a * m + (1.0 - a) * v
+        x = p - self._slow[0]
+        y = torque - self._slow[1]
+        z = (te - self._slow[2]) / self.nominal.torque_per_pa
+        prior = self.noise_var / self._slope_var0
+        # information (Pa^2) relaxes towards the prior's over the forgetting time, as the level's variance
+        self.slope_info += (prior - self.slope_info) * dt / self.forgetting_time
+        if abs(z * self.nominal.torque_per_pa) < self.slope_torque_step:
+            return
         lo, hi = self.band
+        if not 1.0 / hi <= x / z <= 1.0 / lo:
+            return  # the pressure did not move as the engine torque asks: something else moved it
+        w = dt * self.wc / math.pi  # independent samples per sample of the filtered signals
+        info = self.slope_info + w * z * x
+        if not (info > 0.1 * prior and math.isfinite(info)):
+            return
+        new_slope = self.slope + w * z * (y - self.slope * x) / info
+        self.slope_info = info
+        # pivot the line about the current point: its torque here is what the level has learned
+        self.offset += (new_slope - self.slope) * p
+        self.slope = new_slope
+        self.slope_updates += 1
+
+    def _clip(self) -> None:
         nom = self.nominal
-        th = self.theta
-        th[0] = min(max(th[0], lo * nom.torque_per_pa * P_REF), hi * nom.torque_per_pa * P_REF)
-        gain = th[0] / P_REF
-        kiss = min(max(th[1] / gain, lo * nom.kiss_pa), hi * nom.kiss_pa)
-        th[1] = kiss * gain
+        lo, hi = self.band
+        slope = min(max(self.slope, lo * nom.torque_per_pa), hi * nom.torque_per_pa)
+        self.offset *= slope / self.slope
+        self.slope = slope
+        klo, khi = self.kiss_band
+        kiss = min(max(self.offset / slope, klo * nom.kiss_pa), khi * nom.kiss_pa)
+        self.offset = kiss * slope

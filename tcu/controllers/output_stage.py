@@ -70,6 +70,8 @@ class OutputStage:
         """N·m per Pa above the kiss point, from the nominal clutch."""
         self.nominal_stroke = clutch.spring_force / clutch.piston_area
         """Nominal stroke (kiss) pressure ``F_s / A``, Pa."""
+        self.p_floor = (1.0 - self.stroke_tolerance) * self.nominal_stroke
+        """Lowest pressure in slip control, Pa: the nominal kiss point less its part-to-part tolerance."""
         self.calibrate(self.nominal_gain, self.nominal_stroke)
         self.pressure = 0.0
 
@@ -79,12 +81,14 @@ class OutputStage:
         return self._k
 
     def calibrate(self, torque_per_pa: float, kiss_pa: float) -> None:
-        """Use a (learned) clutch calibration: ``T = torque_per_pa (p - kiss_pa)``."""
+        """Use a (learned) clutch calibration: ``T = torque_per_pa (p - kiss_pa)``.
+
+        The floors stay the nominal design's: a learned kiss pressure is an apparent one that also carries
+        the additive torque errors at the operating point (:mod:`tcu.controllers.adaptation`), not where
+        the piston strokes."""
         self._k = torque_per_pa
         self.p_stroke = kiss_pa
-        """Stroke (kiss) pressure in use, Pa."""
-        self.p_floor = (1.0 - self.stroke_tolerance) * kiss_pa
-        """Lowest pressure in slip control, Pa: the kiss point less its part-to-part tolerance."""
+        """Stroke (kiss) pressure of the torque-pressure line in use, Pa."""
 
     def reset(self, pressure: float = 0.0) -> None:
         self.pressure = min(max(pressure, 0.0), self.p_max) if math.isfinite(pressure) else 0.0
@@ -105,7 +109,7 @@ class OutputStage:
             self.pressure = 0.0
             return StageOutput(0.0, 0.0, -1, -1, True)
         target = self.torque_to_pressure(torque_request)
-        return self.ramp_to(target, self.rate_limit, dt, floor=self.p_floor if drive else self.p_stroke)
+        return self.ramp_to(target, self.rate_limit, dt, floor=self.p_floor if drive else self.nominal_stroke)
 
     def ramp_to(self, target: float, rate: float, dt: float, floor: float = 0.0) -> StageOutput:
         """Move the pressure towards ``target`` Pa at most ``rate`` Pa/s, within [0, p_max]."""
