@@ -6,16 +6,24 @@ monotonic clock at the wall-clock time it starts); simulated-time runs (lockstep
 their log with ``simulated=True``: a frame at simulated time t is written at :data:`SIM_START_EPOCH` + t.
 Direction markers (T/R, Tx/Rx) come from ``Message.is_rx``, which the scheduler sets from the node's point
 of view: frames it sent are ``is_rx=False``, frames it received ``is_rx=True``.
+
+Own frames: a node never receives the frames it sent (python-can's default, ``receive_own_messages=False``,
+what SocketCAN and ``virtual`` do).  ``udp_multicast`` cannot keep to that by itself -- the group's loopback,
+which the other processes on the host need, hands every datagram back to the socket that sent it -- so
+:func:`open_bus` drops those echoes there (:class:`OwnEchoFilter`).
 """
 
 from __future__ import annotations
 
 import errno
 import os
+import time
+from collections import Counter, deque
 from pathlib import Path
 from typing import Any
 
 import can
+from can.interfaces.udp_multicast import UdpMulticastBus
 
 from tcu.errors import BusError, ConfigError
 
@@ -54,7 +62,7 @@ def open_bus(
             raise ConfigError("--channel is required with the socketcan interface (e.g. vcan0 or can0)")
         options.pop("bitrate", None)  # SocketCAN bitrate is set with `ip link`, not per socket
     try:
-        return can.Bus(**options)
+        bus = can.Bus(**options)
     except can.CanInterfaceNotImplementedError as exc:
         if options.get("interface") == "socketcan" and _no_kernel_can(exc):
             raise BusError(_NO_CAN_HINT) from exc
@@ -67,6 +75,85 @@ def open_bus(
         iface = options.get("interface", "(from python-can config)")
         chan = options.get("channel", "(none)")
         raise BusError(f"cannot open CAN bus interface={iface} channel={chan}: {exc}") from exc
+    if isinstance(bus, UdpMulticastBus):
+        try:
+            drop_own_echoes(bus)
+        except BusError:
+            bus.shutdown()
+            raise
+    return bus
+
+
+class OwnEchoFilter:
+    """Stands in for ``UdpMulticastBus``'s datagram socket handler (python-can 4.x, ``bus._multicast``):
+    remembers every datagram the bus sends and drops its loopback copy when it comes back, so the node
+    neither processes nor counts its own frames.
+
+    A datagram is the msgpack of the whole frame, the sender's timestamp included, so its bytes identify
+    the frame; another node's frame with the same bytes would need the same ID, data and timestamp to the
+    last bit.  Each datagram sent cancels one copy received, the oldest first (the loopback keeps a
+    socket's order; copies the socket dropped on overflow are skipped).  At most ``keep`` datagrams are
+    remembered: a node that reads nothing for that long does not grow without bound."""
+
+    def __init__(self, inner: Any, keep: int = 4096) -> None:
+        self._inner = inner
+        self._sent: deque[bytes] = deque()
+        self._pending: Counter[bytes] = Counter()
+        self._keep = keep
+        self.echoes_dropped = 0
+
+    def send(self, data: bytes, timeout: float | None = None) -> None:
+        self._sent.append(data)
+        self._pending[data] += 1
+        if len(self._sent) > self._keep:
+            self._forget(self._sent.popleft())
+        self._inner.send(data, timeout)
+
+    def _forget(self, data: bytes) -> None:
+        n = self._pending[data] - 1
+        if n > 0:
+            self._pending[data] = n
+        else:
+            del self._pending[data]
+
+    def recv(self, timeout: float | None) -> tuple[bytes, Any, float] | None:
+        """The next datagram that is not an echo of this bus's own, waiting up to ``timeout`` s in all
+        (None: no limit).  Echoes are consumed here, so ``recv(timeout=0)`` does not stop at one (the
+        reason :func:`open_bus` drops ``can_filters`` off SocketCAN)."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        wait = timeout
+        while True:
+            result = self._inner.recv(wait)
+            if not result:
+                return None
+            data = result[0]
+            if data not in self._pending:
+                return result
+            while True:  # the oldest pending datagram is normally this one; older ones lost their copy
+                old = self._sent.popleft()
+                self._forget(old)
+                if old == data:
+                    break
+            self.echoes_dropped += 1
+            if deadline is not None:
+                wait = max(0.0, deadline - time.monotonic())
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._inner, name)
+
+
+def drop_own_echoes(bus: can.BusABC) -> OwnEchoFilter:
+    """Make a python-can ``udp_multicast`` bus drop the copies of its own frames that the multicast
+    loopback hands back (python-can offers ``receive_own_messages=True`` only, unsupported there, and no
+    way to recognise its own frames after unpacking)."""
+    inner = getattr(bus, "_multicast", None)
+    if inner is None:
+        raise BusError("udp_multicast: this python-can version has no datagram handler to filter own frames in")
+    if isinstance(inner, OwnEchoFilter):
+        return inner
+    echo_filter = OwnEchoFilter(inner)
+    bus._multicast = echo_filter  # type: ignore[attr-defined]
+    return echo_filter
 
 
 _NO_CAN_HINT = (

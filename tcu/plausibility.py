@@ -22,11 +22,21 @@ every fault-free run, passes 60 RPM 0.43 s after the onset.  The monitor therefo
 consequence, not its onset: it stops a lock-up held for seconds, it does not prevent the first one
 (SecOC does, by rejecting the frames).  Calibration, detection time and cost: BENCHMARKS.md,
 "Reliability and security".
+
+Frozen values (:class:`FreezeMonitor`): a speed whose value has not changed to the bit is frozen only when
+the same nominal model says that shaft has moved.  A flat value alone proves nothing -- an ideal, noise-free
+sender on a steady shaft repeats its value for seconds -- and a sender that stopped altogether repeats its
+alive counter, which the receiver rejects (REPEATED) and times out.  The monitor runs the model on the
+*changes* of its inputs since the value last changed (the TCU's own clutch command through the nominal
+actuator lag, the reported engine torque), from zero: what those changes alone must have done to the
+shaft.  That needs neither the shaft's unknown trajectory nor SLIP: a frozen slip makes the controller
+move the pressure against an error that does not go away, and then the model says the shafts moved.
 """
 
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -81,6 +91,22 @@ class ResidualConfig:
                 raise ConfigError(f"residual: {name} must be a finite positive number, got {v!r}")
 
 
+def discrete_plant(
+    nominal: NominalModel, tick: float
+) -> tuple[tuple[tuple[float, ...], ...], tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
+    """The nominal model (:func:`tcu.linear_model.physical_form`) at one sample per ``tick`` (ZOH), as plain
+    floats: ``(A_d, b_clutch, g_engine, e)`` -- the clutch-torque column, the engine-torque column and the
+    constant term."""
+    model = physical_form(nominal)
+    Ad, Bd = discretize(model.A, np.hstack([model.B, model.G_w[:, :1], model.e[:, None]]), tick, "zoh")
+    return (
+        tuple(tuple(float(v) for v in row) for row in Ad),
+        tuple(float(v) for v in Bd[:, 0]),
+        tuple(float(v) for v in Bd[:, 1]),
+        tuple(float(v) for v in Bd[:, 2]),
+    )
+
+
 class ResidualMonitor:
     """Observer + residual filter; :meth:`plausible` once per accepted speed sample.  Pure, no clock.
 
@@ -89,13 +115,9 @@ class ResidualMonitor:
     def __init__(self, config: ResidualConfig, nominal: NominalModel, tick: float) -> None:
         self.config = config
         model = physical_form(nominal)
-        Ad, Bd = discretize(model.A, np.hstack([model.B, model.G_w[:, :1], model.e[:, None]]), tick, "zoh")
         L = observer_gain(model.A, model.C, list(config.observer_poles)) * tick
         # discrete gain of the continuous design (Euler on the correction term: tick << 1/|pole|)
-        self._ad = tuple(tuple(float(v) for v in row) for row in Ad)
-        self._b = tuple(float(v) for v in Bd[:, 0])
-        self._g = tuple(float(v) for v in Bd[:, 1])
-        self._e = tuple(float(v) for v in Bd[:, 2])
+        self._ad, self._b, self._g, self._e = discrete_plant(nominal, tick)
         self._l = tuple(tuple(float(v) for v in row) for row in L)
         self.tick = tick
         clutch = nominal.clutch
@@ -173,3 +195,140 @@ class ResidualMonitor:
         if rt > peak[1] * RAD_S_PER_RPM:
             peak[1] = rt / RAD_S_PER_RPM
         return rp <= self._bounds[0] and rt <= self._bounds[1]
+
+
+STEP = 0.25 * RAD_S_PER_RPM
+"""One step of the speed signals (0.25 RPM, the DBC's factor), rad/s."""
+
+FREEZE_MAX_STEPS = 50
+"""A sample this many ticks or more after the previous one restarts the prediction (the model is not run
+across a gap of 50 ms: the speed frames have timed out long before)."""
+
+
+class FreezeMonitor:
+    """Frozen speed values inside fresh frames (see the module doc).  :meth:`update` once per accepted
+    speed frame; pure, no clock, plain floats (two 3-state predictions, ~40 multiplications per sample).
+
+    A speed is frozen when its value (RPM, as sent) has been the same for ``min_hold`` s while above
+    ``min_rpm``, and the model, driven by the changes of clutch torque and engine torque since the value
+    last changed, predicts that shaft ``moved_rpm`` or more away from it.  ``min_hold`` covers a capture
+    unit that holds its last tooth period between edges; ``moved_rpm`` is several 0.25-RPM steps.  The
+    bound grows from the moment the prediction first left the value by one step (0.25 RPM) as an unexplained
+    clutch-torque ramp of ``torque_ramp`` N·m/s would move the shaft (``moved + torque_ramp t^2 / (2 J)``):
+    a lining whose friction fades, or a kiss point that drifts, while the controller follows it, leaves the
+    real torque and the speeds where they were while the commanded pressure -- and so the prediction --
+    moves.  Calibration (ideal, noise-free sensors and no firing pulses; the physical-disturbance set on
+    all five plant conditions and the five scenarios with all four controllers, 75 runs): the largest
+    prediction on a value that did not change was 0.65 of this bound (a tip-in reported late, 30 %
+    mismatched plant; a friction fade on the clutch -30 % plant reached 16.8 RPM after 0.31 s held);
+    2 RPM and 18 N·m/s (450 RPM/s^2 on the pump) are 1.5 x that envelope.
+
+    The clutch torque is a *lower bound* of what the real clutch does, so that an ideal sender's value,
+    which stays put only while its shaft moves less than one step, is not judged frozen: the command
+    through the nominal dead time and lag, the kiss point taken ``kiss_tolerance`` above the nominal and
+    the torque per Pa ``gain_tolerance`` below it (the part-to-part spread the output stage allows for;
+    a change of ``max(p - kiss, 0)`` is never larger with a higher kiss point), times the friction's
+    ``tanh(slip / alpha)`` at the measured slip (a clutch that sticks near zero slip moves nothing)."""
+
+    def __init__(
+        self,
+        nominal: NominalModel,
+        tick: float,
+        min_hold: float,
+        min_rpm: float,
+        moved_rpm: float,
+        kiss_tolerance: float = 0.25,
+        gain_tolerance: float = 0.3,
+        torque_ramp: float = 18.0,
+    ) -> None:
+        self._ad, self._b, self._g, _e = discrete_plant(nominal, tick)
+        self.tick = tick
+        clutch = nominal.clutch
+        self.gain = (1.0 - gain_tolerance) * clutch.torque_per_newton * clutch.piston_area
+        self.kiss = (1.0 + kiss_tolerance) * clutch.spring_force / clutch.piston_area
+        self.alpha = clutch.alpha
+        self._delay = max(0, round(nominal.actuator.delay / tick))
+        self._lag_a = min(1.0, tick / nominal.actuator.time_constant)
+        self.min_hold = min_hold
+        self.min_rpm = min_rpm
+        self.moved = moved_rpm * RAD_S_PER_RPM
+        # the budget's growth per shaft, rad/s^3: half an unexplained torque ramp over that shaft's inertia
+        self._growth = (0.5 * torque_ramp / nominal.pump_side_inertia, 0.5 * torque_ramp / nominal.turbine_side_inertia)
+        self.reset()
+
+    def reset(self) -> None:
+        self._commands: deque[float] = deque(maxlen=self._delay + 1)
+        self.pressure = math.nan
+        """Apply pressure the actuator reaches (Pa): the command through the nominal dead time and lag."""
+        self.last_time = math.nan
+        self.value = [math.nan, math.nan]
+        """Pump and turbine speed as last received, RPM (as sent)."""
+        self.since = [math.nan, math.nan]
+        """When each value last changed (or the prediction last restarted), s."""
+        self.dx = [(0.0, 0.0, 0.0), (0.0, 0.0, 0.0)]
+        """Per speed: the model's predicted change of (pump, turbine, stator) speed since its value last
+        changed, rad/s."""
+        self._ref = [(0.0, math.nan), (0.0, math.nan)]
+        """Per speed: (clutch torque, engine torque) when its value last changed."""
+        self.moving_since = [math.nan, math.nan]
+        """Per speed: when the prediction first left the held value by one step (0.25 RPM), s."""
+
+    def predicted_move_rpm(self) -> tuple[float, float]:
+        """How far the model says pump and turbine moved since their values last changed, RPM (signed)."""
+        return self.dx[0][0] / RAD_S_PER_RPM, self.dx[1][1] / RAD_S_PER_RPM
+
+    def update(
+        self, pump_rpm: float, turbine_rpm: float, pressure: float, engine_torque: float, now: float
+    ) -> tuple[bool, bool]:
+        """One accepted speed sample (RPM, as sent) under the commanded ``pressure`` (Pa) and the reported
+        ``engine_torque`` (N·m; NaN: unknown, the prediction restarts); whether pump and turbine are frozen."""
+        steps = round((now - self.last_time) / self.tick) if math.isfinite(self.last_time) else 0
+        self.last_time = now
+        if not (0 < steps < FREEZE_MAX_STEPS and math.isfinite(pressure) and math.isfinite(self.pressure)):
+            # start, a gap, or no command known: the actuator assumed settled at the command, no prediction
+            self._commands.clear()
+            self._commands.extend([pressure if math.isfinite(pressure) else 0.0] * (self._delay + 1))
+            self.pressure = self._commands[0]
+            steps = 0
+        slip = (pump_rpm - turbine_rpm) * RAD_S_PER_RPM
+        # in coast the turbine drives the pump and the model's forward flow does not hold: no prediction
+        # nor without the engine torque, one of its two inputs
+        predict = steps > 0 and slip >= 0.0 and math.isfinite(engine_torque)
+        friction = math.tanh(slip / self.alpha) if math.isfinite(slip) else 0.0
+        torques = []
+        for _ in range(steps):
+            self._commands.append(pressure)
+            self.pressure += (self._commands[0] - self.pressure) * self._lag_a
+            torques.append(self.gain * max(self.pressure - self.kiss, 0.0) * friction)
+        torque = torques[-1] if torques else self.gain * max(self.pressure - self.kiss, 0.0) * friction
+        frozen = [False, False]
+        (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = self._ad
+        b, g = self._b, self._g
+        for i, v in enumerate((pump_rpm, turbine_rpm)):
+            if not predict or v != self.value[i]:
+                self.value[i], self.since[i] = v, now
+                self.dx[i] = (0.0, 0.0, 0.0)
+                self._ref[i] = (torque, engine_torque)
+                self.moving_since[i] = math.nan
+                continue
+            u0, te0 = self._ref[i]
+            dte = engine_torque - te0
+            x0, x1, x2 = self.dx[i]
+            for u in torques:
+                du = u - u0
+                x0, x1, x2 = (
+                    a00 * x0 + a01 * x1 + a02 * x2 + b[0] * du + g[0] * dte,
+                    a10 * x0 + a11 * x1 + a12 * x2 + b[1] * du + g[1] * dte,
+                    a20 * x0 + a21 * x1 + a22 * x2 + b[2] * du + g[2] * dte,
+                )
+            self.dx[i] = (x0, x1, x2)
+            move = abs((x0, x1)[i])
+            if move >= STEP and not self.moving_since[i] <= now:
+                self.moving_since[i] = now
+            t = now - self.moving_since[i]
+            frozen[i] = (
+                v > self.min_rpm
+                and now - self.since[i] >= self.min_hold - 1e-9
+                and move >= self.moved + self._growth[i] * t * t
+            )
+        return frozen[0], frozen[1]

@@ -28,12 +28,15 @@ Plausibility rules (documented; constants in :class:`TcuConfig`):
   a tooth-count glitch or a missing tooth.  The sample is replaced by the previous one and counted;
   ``implausible_after`` in a row latch the fault;
 * a speed of 0 while the other shaft turns faster than ``dropout_rpm`` (sensor dropout);
-* a speed value unchanged, to the last bit, for ``stale_after`` while above ``stale_min_rpm`` (a value
-  frozen behind a valid counter and CRC, which E2E cannot see).  A tone wheel's pitch errors and timer
-  quantization, and the engine's firing pulses, move a turning shaft's reading by several 0.25-RPM
-  steps every sample; a wheel with N teeth gives a new period every 60/(N n) s, so ``stale_min_rpm``
-  must keep that well below ``stale_after`` (12 teeth at 300 RPM: 17 ms).  40 ms + 3 latching samples +
-  the release ramp keeps a freeze inside the 80 ms detection-plus-reaction budget (measured: 67 ms).
+* a frozen speed value inside fresh frames (valid counter and CRC, which E2E cannot see): unchanged to
+  the bit for at least ``stale_after`` above ``stale_min_rpm`` *while the nominal model, driven by the
+  changes of the TCU's own clutch command and of the reported engine torque since the value last changed,
+  says that shaft moved* ``stale_moved_rpm`` or more (:class:`tcu.plausibility.FreezeMonitor`).  A flat
+  value alone is no fault: an ideal, noise-free sender on a steady shaft repeats its value for seconds.
+  A frozen *sender* repeats its alive counter: those frames are REPEATED, rejected, and the speed message
+  times out (SENSOR_INVALID).  ``stale_after`` covers a capture unit holding its last tooth period between
+  edges (a wheel with N teeth gives a new period every 60/(N n) s: 12 teeth at 300 RPM, 17 ms).  A value
+  that freezes while nothing changes is harmless until something does: then the model says so.
 """
 
 from __future__ import annotations
@@ -52,7 +55,7 @@ from tcu.controllers.slip import CONTROLLERS, ControllerConfig, SlipController, 
 from tcu.errors import ConfigError
 from tcu.faults import FAILSAFE_CAUSES, Fault
 from tcu.params import NominalModel
-from tcu.plausibility import ResidualConfig, ResidualMonitor
+from tcu.plausibility import FreezeMonitor, ResidualConfig, ResidualMonitor
 from tcu.secoc import KeyRing
 from tcu.units import PA_PER_KPA, RAD_S_PER_RPM, RPM_PER_RAD_S
 
@@ -108,8 +111,12 @@ class TcuConfig:
     implausible_after: int = 3
     dropout_rpm: float = 300.0
     stale_after: float = 0.04
-    """A speed value unchanged this long (s) above ``stale_min_rpm`` is implausible (frozen)."""
+    """A speed value unchanged this long (s) or longer may be frozen (see ``stale_moved_rpm``)."""
     stale_min_rpm: float = 300.0
+    """... above this speed (RPM); a shaft at rest reads a constant 0."""
+    stale_moved_rpm: float = 2.0
+    """... and is frozen once the model says the shaft moved this far (RPM: 8 steps of 0.25) since the value
+    last changed; the bound grows with time (:class:`~tcu.plausibility.FreezeMonitor`)."""
     learn_after: float = 1.0
     """The clutch adaptation learns from this long (s) after entering SLIP, in a held slip only."""
     learn_band_rpm: float = 30.0
@@ -146,6 +153,7 @@ class TcuConfig:
             "dropout_rpm",
             "stale_after",
             "stale_min_rpm",
+            "stale_moved_rpm",
             "learn_after",
             "learn_band_rpm",
         ):
@@ -167,7 +175,8 @@ class TcuCounters:
     """Fail-safe entries by the fault flag(s) that caused them."""
     implausible_samples: int = 0
     stale_samples: int = 0
-    """Samples rejected because a speed value stopped changing (a subset of ``implausible_samples``)."""
+    """Samples rejected because a speed value stayed put while the model says its shaft moved (frozen; a
+    subset of ``implausible_samples``)."""
     foreign_commands: int = 0
     tx_failures: int = 0
     output_gaps: int = 0
@@ -191,6 +200,9 @@ class TcuCore:
         self.tx = Transmitter(contract, sent, config.secoc_keys)
         self.residual = (
             ResidualMonitor(config.residual, config.nominal, config.tick) if config.residual is not None else None
+        )
+        self.freeze = FreezeMonitor(
+            config.nominal, config.tick, config.stale_after, config.stale_min_rpm, config.stale_moved_rpm
         )
         self._actuator_timeout = contract.spec("TCC_COMMAND").timeout
         self.controller: SlipController = make_slip_controller(
@@ -224,8 +236,7 @@ class TcuCore:
         self.residual_latched = False
         """A residual alarm qualified (``implausible_after`` in a row): IMPLAUSIBLE_SENSOR until reset."""
         self._last_rejected: tuple[float, float] | None = None
-        self._raw_speeds: tuple[float, float] = (math.nan, math.nan)
-        self._changed_at: tuple[float, float] = (0.0, 0.0)
+        self.freeze.reset()
         self._bus_error_until = -math.inf
         self._send_failures: deque[float] = deque(maxlen=20)
         self.omega_p = 0.0
@@ -270,19 +281,10 @@ class TcuCore:
 
     # -- helpers ---------------------------------------------------------------------------------------
     def _is_stale(self, pump: float, turbine: float, now: float) -> bool:
-        """Whether a speed value (RPM, as sent) has not changed for ``stale_after`` while turning."""
-        cfg = self.config
-        last_p, last_t = self._raw_speeds
-        since_p, since_t = self._changed_at
-        if pump != last_p:
-            since_p = now
-        if turbine != last_t:
-            since_t = now
-        self._raw_speeds, self._changed_at = (pump, turbine), (since_p, since_t)
-        limit = cfg.stale_after - 1e-9
-        return (pump > cfg.stale_min_rpm and now - since_p >= limit) or (
-            turbine > cfg.stale_min_rpm and now - since_t >= limit
-        )
+        """Whether a speed value (RPM, as sent) is frozen: it stayed put while the model says its shaft
+        moved (:class:`~tcu.plausibility.FreezeMonitor`)."""
+        frozen_p, frozen_t = self.freeze.update(pump, turbine, self.pressure, self._engine_torque(), now)
+        return frozen_p or frozen_t
 
     def _in_drive(self, engine_torque: float, now: float) -> bool:
         """Whether the engine has driven (torque >= ``drive_torque_min``) for ``reverse_slip_settle``."""
@@ -431,6 +433,7 @@ class TcuCore:
             if self.state in (TccState.ENGAGING, TccState.SLIP):
                 self.state = TccState.OPEN
             self._healthy_since = None
+            self.freeze.reset()
             if self.residual is not None:
                 self.residual.reset()
         engine_torque = self._engine_torque()

@@ -144,8 +144,10 @@ def test_the_speed_step_limit_grows_with_the_time_since_the_last_sample(contract
 
 
 def test_frozen_speed_values_behind_valid_frames_are_implausible(contract):
-    """Pass: valid frames whose speed values stop changing (stale) drive FAIL_SAFE after stale_after
-    (50 ms) above stale_min_rpm; a shaft at rest reading a constant 0 is not stale."""
+    """Pass: valid frames whose speed values stop changing while the reported engine torque steps by
+    +60 N·m (the model: the pump must speed up ~3 RPM per ms) drive FAIL_SAFE once the value has been held
+    stale_after (40 ms) and implausible_after samples in a row were judged; the same flat values with
+    steady inputs are a steady shaft, not a fault; a shaft at rest reading a constant 0 is not stale."""
     cfg = TcuConfig(controller="idobc", always_enabled=True, slip_target=50 * math.pi / 30)
     core = TcuCore(cfg, contract)
     feeder = Feeder(contract)
@@ -155,15 +157,20 @@ def test_frozen_speed_values_behind_valid_frames_are_implausible(contract):
     detected = None
     for k in range(100):
         now = frozen_at + k * 1e-3
-        for f in feeder.frames(now, pump=1503.0, turbine=1451.0, ripple=False):
+        for f in feeder.frames(now, pump=1503.0, turbine=1451.0, ripple=False, engine_nm=120.0):
             core.on_frame(f, now)
         core.tick(now)
         if detected is None and core.state == TccState.FAIL_SAFE:
             detected = now
     assert detected is not None and core.faults & Fault.IMPLAUSIBLE_SENSOR
     print(f"stale values: FAIL_SAFE {(detected - frozen_at) * 1e3:.0f} ms after the values froze")
-    # stale_after, then implausible_after samples in a row latch the fault
     assert cfg.stale_after <= detected - frozen_at <= cfg.stale_after + cfg.implausible_after * 1e-3 + 1e-9
+    assert core.counters.stale_samples > 0
+
+    steady = TcuCore(cfg, contract)
+    run(steady, feeder, 0.3)
+    run(steady, feeder, 1.0, t0=0.3, pump=1500.0, turbine=1450.0, ripple=False)  # slip = target
+    assert steady.state == TccState.SLIP and steady.counters.stale_samples == 0
     at_rest = TcuCore(TcuConfig(controller="pi"), contract)
     run(at_rest, feeder, 0.3, pump=0.0, turbine=0.0, enable=0.0, ripple=False)
     assert at_rest.counters.stale_samples == 0 and at_rest.counters.implausible_samples == 0
