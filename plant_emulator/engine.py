@@ -29,6 +29,8 @@ import numpy as np
 from tcu.params import _param, _Validated
 from tcu.units import RAD_S_PER_RPM, RPM_PER_RAD_S
 
+TWO_PI = 2.0 * math.pi
+
 
 @dataclass(frozen=True)
 class EngineParams(_Validated):
@@ -55,6 +57,7 @@ class Engine:
     def __init__(self, params: EngineParams, seed: int) -> None:
         self.params = params
         self._seed = seed
+        self._firings = params.cylinders / 2.0
         self.reset()
 
     def reset(self) -> None:
@@ -70,7 +73,7 @@ class Engine:
 
     @property
     def firings_per_rev(self) -> float:
-        return self.params.cylinders / 2.0
+        return self._firings
 
     def torque(self, crank_angle: float, mean_torque: float, misfire_every: int = 0) -> float:
         """Crank torque, N·m, at ``crank_angle`` rad for the given mean (indicated minus friction).
@@ -84,8 +87,8 @@ class Engine:
         depend on ``N``.
         """
         p = self.params
-        phase = self.firings_per_rev * crank_angle
-        event = math.floor(phase / (2.0 * math.pi))
+        phase = self._firings * crank_angle
+        event = math.floor(phase / TWO_PI)
         if event != self._event:
             self._event = event
             self._gain = 1.0 + p.cycle_cov * float(self._rng.standard_normal())

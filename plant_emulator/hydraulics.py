@@ -29,6 +29,8 @@ class Hydraulics:
         self.params = params
         self.tick = tick
         self._n_delay = max(0, round(params.delay / tick))
+        self._dt = math.nan
+        self._a = 0.0
         self.reset()
 
     def reset(self, pressure: float = 0.0) -> None:
@@ -43,6 +45,9 @@ class Hydraulics:
         if self._n_delay:
             self._line.append(command)
             command = self._line.popleft()
-        a = math.exp(-dt / self.params.time_constant)
+        if dt != self._dt:  # the lag's coefficient, computed again only when dt changes
+            self._a = math.exp(-dt / self.params.time_constant)
+            self._dt = dt
+        a = self._a
         self.pressure = a * self.pressure + (1.0 - a) * command
         return self.pressure

@@ -11,6 +11,7 @@ the clutch engages the engine speed falls towards the turbine speed as it does i
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -156,6 +157,11 @@ class PlantDivergedError(TccError):
 class Plant:
     """The emulated driveline (pure object).
 
+    :meth:`step` integrates the right-hand side :meth:`TorqueConverter.rates_kernel` builds (one fused
+    plain-float function per step); with :attr:`fused` False it composes
+    :meth:`TorqueConverter.derivatives` and the road load instead: the same equations and the same
+    numbers, bit for bit (``tests/test_kernels.py``), slower.
+
     Overrun (turbine faster than pump, e.g. under a large disturbance with the clutch open) would
     reverse the torus flow, where Hrovat's equations -- written for forward flow, with inlet shock
     losses -- do not apply.  We hold the flow at >= 0: in overrun the fluid then carries no torque and
@@ -163,6 +169,9 @@ class Plant:
     converter model.  Held at zero, ``Q' = 0`` is a constraint (:meth:`TorqueConverter.derivatives`):
     the shafts and the stator then feel no flow reaction, and the freewheeling stator keeps its speed.
     """
+
+    fused = True
+    """Integrate the fused right-hand side (the object composition when False)."""
 
     def __init__(self, config: PlantConfig, nominal: NominalModel | None = None) -> None:
         """``config.model`` is the *true* plant; ``nominal`` (default: the same) defines the slip
@@ -270,86 +279,80 @@ class Plant:
         t_dp = self.j_pump * d[0] - inputs.pump_load
         t_dt = self.j_turbine * d[1] + self.j_vehicle * d[1] + inputs.output_torque
         t_ds = self.config.model.converter.i_stator * d[2]
-        deriv = tc.derivatives
+        if self.fused:
+            dl = self.config.model.driveline
+            weight = dl.vehicle_mass * dl.gravity
+            ratio = dl.overall_ratio
+            road_constants = (
+                weight * dl.rolling_coeff,
+                0.5 * dl.air_density * dl.drag_area,
+                weight * grade,
+                dl.wheel_radius,
+                ratio,
+                ratio * dl.driveline_efficiency,
+            )
+            f = tc.rates_kernel(pressure, t_dp, t_ds, k_s, c_s, road_constants, t_dt, inv_jv)
+        else:
+            deriv = tc.derivatives
 
-        def f(
-            x: tuple[float, float, float, float, float, float], t_engine: float
-        ) -> tuple[float, float, float, float, float, float]:
-            wp, wt, ws, q, phi, wv = x
-            shaft = k_s * phi + c_s * (wt - wv)
-            dwp, dwt, dws, dq = deriv((wp, wt, ws, q), t_engine + t_dp, shaft, pressure, t_ds, False)
-            dwv = (shaft - road(wv, grade) - t_dt) * inv_jv
-            return (dwp, dwt, dws, dq, wt - wv, dwv)
+            def f(
+                x: tuple[float, float, float, float, float, float], t_engine: float
+            ) -> tuple[float, float, float, float, float, float]:
+                wp, wt, ws, q, phi, wv = x
+                shaft = k_s * phi + c_s * (wt - wv)
+                dwp, dwt, dws, dq = deriv((wp, wt, ws, q), t_engine + t_dp, shaft, pressure, t_ds, False)
+                dwv = (shaft - road(wv, grade) - t_dt) * inv_jv
+                return (dwp, dwt, dws, dq, wt - wv, dwv)
 
         misfire = inputs.misfire_every
         engine = self.engine
+        torque: Callable[[float, float], float] = engine.torque
+        if misfire:
 
-        def torque(angle: float, mean: float) -> float:
-            return engine.torque(angle, mean, misfire) if misfire else engine.torque(angle, mean)
+            def torque(angle: float, mean: float) -> float:
+                return engine.torque(angle, mean, misfire)
 
         t_engine = 0.0
         x = (st.omega_p, st.omega_t, st.omega_s, st.q, self.twist, self.omega_v)
+        x0, x1, x2, x3, x4, x5 = x
         for _ in range(n):
-            wp0, wt0 = x[0], x[1]
+            wp0, wt0 = x0, x1
             # crank torque at the RK4 stage angles: the 40-50 Hz firing pulse is resolved within the step
             th = self.theta_p
             te0 = torque(th, mean)
             te_half = torque(th + 0.5 * h * wp0, mean)
             t_engine = torque(th + h * wp0, mean)
             hh = 0.5 * h
-            k1 = f(x, te0)
-            k2 = f(
-                (
-                    x[0] + hh * k1[0],
-                    x[1] + hh * k1[1],
-                    x[2] + hh * k1[2],
-                    x[3] + hh * k1[3],
-                    x[4] + hh * k1[4],
-                    x[5] + hh * k1[5],
-                ),
-                te_half,
+            # classical RK4, the state and the stages as plain floats
+            a0, a1, a2, a3, a4, a5 = f((x0, x1, x2, x3, x4, x5), te0)
+            b0, b1, b2, b3, b4, b5 = f(
+                (x0 + hh * a0, x1 + hh * a1, x2 + hh * a2, x3 + hh * a3, x4 + hh * a4, x5 + hh * a5), te_half
             )
-            k3 = f(
-                (
-                    x[0] + hh * k2[0],
-                    x[1] + hh * k2[1],
-                    x[2] + hh * k2[2],
-                    x[3] + hh * k2[3],
-                    x[4] + hh * k2[4],
-                    x[5] + hh * k2[5],
-                ),
-                te_half,
+            c0, c1, c2, c3, c4, c5 = f(
+                (x0 + hh * b0, x1 + hh * b1, x2 + hh * b2, x3 + hh * b3, x4 + hh * b4, x5 + hh * b5), te_half
             )
-            k4 = f(
-                (
-                    x[0] + h * k3[0],
-                    x[1] + h * k3[1],
-                    x[2] + h * k3[2],
-                    x[3] + h * k3[3],
-                    x[4] + h * k3[4],
-                    x[5] + h * k3[5],
-                ),
-                t_engine,
+            d0, d1, d2, d3, d4, d5 = f(
+                (x0 + h * c0, x1 + h * c1, x2 + h * c2, x3 + h * c3, x4 + h * c4, x5 + h * c5), t_engine
             )
             h6 = h / 6.0
-            ws_new = x[2] + h6 * (k1[2] + 2.0 * k2[2] + 2.0 * k3[2] + k4[2])
-            q_new = x[3] + h6 * (k1[3] + 2.0 * k2[3] + 2.0 * k3[3] + k4[3])
-            x = (
-                x[0] + h6 * (k1[0] + 2.0 * k2[0] + 2.0 * k3[0] + k4[0]),
-                x[1] + h6 * (k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1]),
-                ws_new if ws_new > 0.0 else 0.0,  # one-way clutch
-                q_new if q_new > 0.0 else 0.0,  # no reverse torus flow (see the class docstring)
-                x[4] + h6 * (k1[4] + 2.0 * k2[4] + 2.0 * k3[4] + k4[4]),
-                x[5] + h6 * (k1[5] + 2.0 * k2[5] + 2.0 * k3[5] + k4[5]),
-            )
+            ws_new = x2 + h6 * (a2 + 2.0 * b2 + 2.0 * c2 + d2)
+            q_new = x3 + h6 * (a3 + 2.0 * b3 + 2.0 * c3 + d3)
+            x0 = x0 + h6 * (a0 + 2.0 * b0 + 2.0 * c0 + d0)
+            x1 = x1 + h6 * (a1 + 2.0 * b1 + 2.0 * c1 + d1)
+            x2 = ws_new if ws_new > 0.0 else 0.0  # one-way clutch
+            x3 = q_new if q_new > 0.0 else 0.0  # no reverse torus flow (see the class docstring)
+            x4 = x4 + h6 * (a4 + 2.0 * b4 + 2.0 * c4 + d4)
+            x5 = x5 + h6 * (a5 + 2.0 * b5 + 2.0 * c5 + d5)
             t0 = self.time
             self.time = t0 + h
             th_p0, th_t0 = self.theta_p, self.theta_t
-            self.theta_p += 0.5 * h * (wp0 + x[0])
-            self.theta_t += 0.5 * h * (wt0 + x[1])
-            self.pump_sensor.advance(t0, th_p0, wp0, self.time, self.theta_p, x[0])
-            self.turbine_sensor.advance(t0, th_t0, wt0, self.time, self.theta_t, x[1])
-        if not all(math.isfinite(v) for v in x):
+            self.theta_p += 0.5 * h * (wp0 + x0)
+            self.theta_t += 0.5 * h * (wt0 + x1)
+            self.pump_sensor.advance(t0, th_p0, wp0, self.time, self.theta_p, x0)
+            self.turbine_sensor.advance(t0, th_t0, wt0, self.time, self.theta_t, x1)
+        x = (x0, x1, x2, x3, x4, x5)
+        fin = math.isfinite
+        if not (fin(x0) and fin(x1) and fin(x2) and fin(x3) and fin(x4) and fin(x5)):
             raise PlantDivergedError(f"the plant model diverged at t = {self.time:.3f} s (state {x})")
         st.omega_p, st.omega_t, st.omega_s, st.q, self.twist, self.omega_v = x
         self._shaft_torque = k_s * self.twist + c_s * (st.omega_t - self.omega_v)

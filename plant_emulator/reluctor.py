@@ -31,6 +31,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
+from itertools import islice
 
 import numpy as np
 
@@ -84,6 +85,8 @@ class ReluctorSensor:
         for i, k in enumerate(present):
             prev = present[i - 1] if i > 0 else present[-1] - n
             self._pitches.append(k - prev)
+        # the angle credited to an edge, per pitch count since the previous one, rad
+        self._pitch_angles = {k: k * TWO_PI / params.teeth for k in {1, *self._pitches}}
         self.set_faults()
         self.reset()
 
@@ -120,14 +123,16 @@ class ReluctorSensor:
         self.edges_added = 0
         self._spurious_pending = False
 
-    def _next_edge_angle(self) -> float:
-        return self._rev * TWO_PI + self._edges[self._idx]
-
     def advance(self, t0: float, theta0: float, omega0: float, t1: float, theta1: float, omega1: float) -> None:
         """Record every tooth edge the shaft passed between ``(t0, theta0)`` and ``(t1, theta1)``.
 
         The angle in between follows the quadratic with end speeds ``omega0``, ``omega1``.
         """
+        edges = self._edges
+        idx = self._idx
+        target = self._rev * TWO_PI + edges[idx]  # the next edge's angle
+        if not target <= theta1:
+            return  # no edge in this step (most steps of the turbine wheel)
         h = t1 - t0
         if h <= 0.0:
             return
@@ -135,10 +140,9 @@ class ReluctorSensor:
         acc = (omega1 - omega0) / h
         if not (math.isfinite(theta0) and math.isfinite(theta1)) or theta1 - theta0 > 1e3:
             return  # a diverged shaft: no edges (the plant reports the divergence)
-        while True:
-            target = self._next_edge_angle()
-            if not target <= theta1:
-                break
+        resolution = p.timer_resolution
+        n_edges = len(edges)
+        while target <= theta1:
             dtheta = target - theta0
             if abs(acc) < 1e-9 or omega0 <= 0.0:
                 tau = dtheta / max(omega0, 1e-9) if omega0 > 0.0 else h * dtheta / max(theta1 - theta0, 1e-12)
@@ -147,10 +151,10 @@ class ReluctorSensor:
                 tau = (-omega0 + math.sqrt(max(disc, 0.0))) / acc
             tau = min(max(tau, 0.0), h)
             t_edge = t0 + tau
-            if p.timer_resolution > 0.0:
-                t_edge = math.floor(t_edge / p.timer_resolution) * p.timer_resolution
-            pitches = self._pitches[self._idx] if p.handle_gap else 1
-            if self.open_circuit or self._idx in self.missing_teeth:
+            if resolution > 0.0:
+                t_edge = math.floor(t_edge / resolution) * resolution
+            pitches = self._pitches[idx] if p.handle_gap else 1
+            if self.open_circuit or idx in self.missing_teeth:
                 self.edges_suppressed += 1
             else:
                 if self._spurious_pending and self.edges_seen:
@@ -158,20 +162,25 @@ class ReluctorSensor:
                     self.edges_added += 1
                     self._record(0.5 * (self._last_edge_time + t_edge), pitches)
                 self._record(t_edge, pitches)
-            self._idx += 1
-            if self._idx == len(self._edges):
-                self._idx = 0
+            idx += 1
+            if idx == n_edges:
+                idx = 0
                 self._rev += 1
+            self._idx = idx
+            target = self._rev * TWO_PI + edges[idx]
 
     def _record(self, t_edge: float, pitches: int) -> None:
         """A captured edge, credited with ``pitches`` nominal tooth pitches since the previous one."""
-        self._times.append(t_edge)
-        self._angles.append(pitches * TWO_PI / self.params.teeth)
+        times, angles = self._times, self._angles
+        times.append(t_edge)
+        angles.append(self._pitch_angles[pitches])
         self._last_edge_time = t_edge
         self.edges_seen += 1
-        if len(self._times) >= 2:
-            span = self._times[-1] - self._times[0]
-            angle = sum(list(self._angles)[1:])
+        n = len(times)
+        if n >= 2:
+            span = times[-1] - times[0]
+            # the angles since the oldest edge; one period (two edges) is the angle itself
+            angle = angles[1] if n == 2 else sum(islice(angles, 1, None))
             if span > 0.0:
                 self.speed = angle / span
 

@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -111,7 +112,8 @@ class TorqueConverter:
         held = m_full[np.ix_([0, 1, 3], [0, 1, 3])]
         self._inv_free = tuple(tuple(float(v) for v in row) for row in np.linalg.inv(m_full))
         self._inv_held = tuple(tuple(float(v) for v in row) for row in np.linalg.inv(held))
-        self.fluid_torques = FluidModel(converter).fluid_torques
+        self.fluid = FluidModel(converter)
+        self.fluid_torques = self.fluid.fluid_torques
         self._rho_s_stator = rho * tc.s_stator
         self.last = ConverterOutputs(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, True)
         self.inputs: PlantInputs = NO_INPUTS
@@ -194,6 +196,111 @@ class TorqueConverter:
             0.0,
             False,
         )
+
+    def rates_kernel(
+        self,
+        pressure: float,
+        t_pump: float,
+        t_stator: float,
+        shaft_stiffness: float,
+        shaft_damping: float,
+        road: tuple[float, float, float, float, float, float],
+        t_vehicle: float,
+        inv_j_vehicle: float,
+    ) -> Any:
+        """The plant's right-hand side for one step, fused into one plain-float function.
+
+        Returns ``rates(x, t_engine) -> (w_p', w_t', w_s', Q', phi', w_v')`` for the state ``x = (w_p,
+        w_t, w_s, Q, phi, w_v)`` (rad/s, m^3/s, shaft twist rad, vehicle speed as turbine speed rad/s):
+        :meth:`derivatives` (with ``keep=False``) of the converter, (2.1)-(2.4) with Hrovat's pressure
+        loss via :class:`~tcu.converter.FluidModel`, the clutch (2.5), the mass matrix of (2.6)-(2.9)
+        with the one-way clutch and the flow pinned at zero, composed with the driveline the plant adds
+        (shaft torque ``k phi + c (w_t - w_v)``, the road load of
+        :meth:`~tcu.params.DrivelineParams.road_load_torque`), written out with the same operations in
+        the same order, so it gives the same numbers bit for bit (``tests/test_kernels.py``).  The
+        inputs held over the step are folded in once: pump-shaft torque ``t_pump`` added to the crank
+        torque, stator torque ``t_stator``, the road-load constants ``road`` = (weight x rolling
+        coefficient, 1/2 rho_air C_d A, weight x grade, wheel radius, overall ratio, overall ratio x
+        driveline efficiency), the torque ``t_vehicle`` on the vehicle inertia (N·m) and
+        ``1 / J_vehicle``."""
+        rho, inv_area, rp2, rt2, rs2, rtp, rtt, rts, dp, dt_, ds, k_shock, k_fric, rp, rt, rs = self.fluid._k
+        c = self.clutch
+        inp = self.inputs
+        undisturbed = inp is NO_INPUTS
+        if undisturbed:
+            force = c.piston_area * pressure - c.spring_force
+            k_clutch = c.torque_per_newton * force  # (2.5) mu n r (A p - F_s), the slip term aside
+        else:
+            force = c.piston_area * (pressure - inp.kiss_offset) - c.spring_force
+            k_clutch = c.torque_per_newton
+        applied = force > 0.0
+        friction = inp.friction_factor
+        alpha = c.alpha
+        (h00, h01, h02), (h10, h11, h12), (h20, h21, h22) = self._inv_held
+        (f00, f01, f02, f03), (f10, f11, f12, f13), (f20, f21, f22, f23), (f30, f31, f32, f33) = self._inv_free
+        rho_s_stator = self._rho_s_stator
+        j_pump, j_turbine, i_stator = self.j_pump, self.j_turbine, self.tc.i_stator
+        w_roll, c_aero, w_grade, r_wheel, ratio, ratio_eff = road
+        tanh = math.tanh
+        rpm = RPM_PER_RAD_S
+
+        def rates(
+            x: tuple[float, float, float, float, float, float], t_engine: float
+        ) -> tuple[float, float, float, float, float, float]:
+            wp, wt, ws, q, phi, wv = x
+            shaft = shaft_stiffness * phi + shaft_damping * (wt - wv)
+            # fluid torques and flow equation, (2.1)-(2.4) (FluidModel.fluid_torques)
+            v = q * inv_area
+            mp = wp * rp2 + v * rtp
+            mt = wt * rt2 + v * rtt
+            ms = ws * rs2 + v * rts
+            rq = rho * q
+            tau_p = -rq * (mp - ms)
+            tau_t = -rq * (mt - mp)
+            tau_s = -rq * (ms - mt)
+            vp = rs * (ws - wp) + v * dp
+            vt = rp * (wp - wt) + v * dt_
+            vs = rt * (wt - ws) + v * ds
+            p_loss = k_shock * (vp * vp + vt * vt + vs * vs) + k_fric * v * v
+            f_q = (
+                rho * (rp2 * (wp * wp - wt * wp) + rt2 * (wt * wt - ws * wt) + rs2 * (ws * ws - wp * ws))
+                + rho * v * (wp * (rtp - rts) + wt * (rtt - rtp) + ws * (rts - rtt))
+                - p_loss
+            )
+            tau_s += t_stator
+            # clutch (2.5)
+            slip = wp - wt
+            if not applied:
+                t_c = 0.0
+            elif undisturbed:
+                t_c = k_clutch * tanh(slip / alpha)
+            else:
+                t_c = k_clutch * friction(slip * rpm) * force * tanh(slip / alpha)
+            fp = tau_p + (t_engine + t_pump) - t_c
+            ft = tau_t - shaft + t_c
+            # the mass matrix of (2.6)-(2.9), one-way clutch (_accelerations)
+            free = True
+            if ws <= 0.0:
+                dq = h20 * fp + h21 * ft + h22 * f_q
+                if rho_s_stator * dq - tau_s >= 0.0:
+                    dwp = h00 * fp + h01 * ft + h02 * f_q
+                    dwt = h10 * fp + h11 * ft + h12 * f_q
+                    dws = 0.0
+                    free = False
+            if free:
+                dwp = f00 * fp + f01 * ft + f02 * tau_s + f03 * f_q
+                dwt = f10 * fp + f11 * ft + f12 * tau_s + f13 * f_q
+                dws = f20 * fp + f21 * ft + f22 * tau_s + f23 * f_q
+                dq = f30 * fp + f31 * ft + f32 * tau_s + f33 * f_q
+            if q <= 0.0 and dq < 0.0:  # the flow pinned at zero (derivatives)
+                dwp, dwt, dq = fp / j_pump, ft / j_turbine, 0.0
+                dws = 0.0 if ws <= 0.0 and tau_s <= 0.0 else tau_s / i_stator
+            # driveline: road load at the turbine shaft (DrivelineParams.road_load_torque)
+            vv = wv * r_wheel / ratio
+            road_load = (w_roll + c_aero * vv * abs(vv) + w_grade) * r_wheel / ratio_eff
+            return (dwp, dwt, dws, dq, wt - wv, (shaft - road_load - t_vehicle) * inv_j_vehicle)
+
+        return rates
 
     def substeps(self, pressure: float, dt: float) -> int:
         """Number of RK4 substeps for ``dt`` so that ``h <= max_substep`` and ``h k_clutch <= 1.5``."""

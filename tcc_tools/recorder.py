@@ -7,6 +7,7 @@ frames, per sensor) sample.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 import can
@@ -133,6 +134,12 @@ class Recorder:
                     self._min_spacing = 2.0 * span / max(len(self.rows) - 1, 1)
             return True
         return False
+
+    def feed_all(self, frames: Iterable[can.Message]) -> None:
+        """:meth:`feed` every frame of ``frames`` in order (a run's frames, kept and decoded after it)."""
+        feed = self.feed
+        for msg in frames:
+            feed(msg)
 
     def arrays(self) -> dict[str, np.ndarray]:
         data = np.array(self.rows, dtype=float) if self.rows else np.zeros((0, len(COLUMNS)))

@@ -1,17 +1,21 @@
-"""One closed-loop run: the TCU and the emulator services on python-can's ``virtual`` bus, in lockstep.
+"""One closed-loop run: the TCU and the emulator services on an in-process CAN bus, in lockstep.
 
 Both nodes are the same :class:`~tcu.service.TcuCore` and :class:`~plant_emulator.service.EmulatorCore`
-the two console commands run; every frame goes through the DBC codec and the bus.  A third bus
-participant records everything (the trace and the metrics are computed from the truth frames).
+the two console commands run; every frame goes through the DBC codec and the bus.  The bus is the
+``tcc-lockstep`` python-can interface (:mod:`tcc_tools.lockstep_bus`) by default, python-can's
+``virtual`` on request (``bus="virtual"``, ``tcc-study run --bus virtual``); both give the same run.
+Every frame sent is recorded (the trace and the metrics are computed from the truth frames).
 ``tcc-study run`` and ``tcc-study sweep`` both call :func:`run_closed_loop`.
 """
 
 from __future__ import annotations
 
+import gc
 import itertools
 import math
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -31,10 +35,14 @@ from tcu.controllers.adaptation import Calibration
 from tcu.controllers.design import Cancellation
 from tcu.controllers.slip import ControllerConfig
 from tcu.errors import ConfigError
-from tcu.scheduler import TickStats, deliver, send_all
+from tcu.scheduler import TickStats, deliver_in_process, send_in_process
 from tcu.service import TcuConfig, TcuCore
 
 _run_ids = itertools.count()
+
+BUSES = ("tcc-lockstep", "virtual")
+"""python-can interfaces a run can close its loop on (in-process, one channel per run)."""
+DEFAULT_BUS = "tcc-lockstep"
 
 
 @dataclass(frozen=True)
@@ -60,6 +68,9 @@ class RunSpec:
     """Command slip control over UDS (RoutineControl / WriteDataByIdentifier from a scripted tester,
     :class:`tcu.uds.ScenarioTester`) instead of TESTER_REQUEST; the emulator's TESTER_REQUEST frames stay
     on the bus as the scenario's reference for the metrics, and the TCU drops them."""
+    kernels: bool = True
+    """The controller cores' plain-float kernels (:attr:`ControllerConfig.kernels`); False: their numpy
+    reference path."""
 
     def __post_init__(self) -> None:
         for name in ("level_pct", "mismatch_pct", "torque_signal_error_pct"):
@@ -77,14 +88,6 @@ class RunResult:
     emulator: EmulatorCore | None = field(repr=False, default=None)
 
 
-class _Feed(can.Listener):
-    def __init__(self, recorder: Recorder) -> None:
-        self.recorder = recorder
-
-    def on_message_received(self, msg: can.Message) -> None:
-        self.recorder.feed(msg)
-
-
 def build_nodes(spec: RunSpec, contract: Contract) -> tuple[TcuCore, EmulatorCore]:
     scenario = load_scenario(spec.scenario, spec.duration)
     faults = fault_set(spec.faults).specs if spec.faults is not None else ()
@@ -92,7 +95,7 @@ def build_nodes(spec: RunSpec, contract: Contract) -> tuple[TcuCore, EmulatorCor
     tcu = TcuCore(
         TcuConfig(
             controller=spec.controller,
-            control=ControllerConfig(cancellation=cancellation),
+            control=ControllerConfig(cancellation=cancellation, kernels=spec.kernels),
             calibration=spec.calibration,
         ),
         contract,
@@ -118,8 +121,25 @@ def run_closed_loop(
     trace: str | Path | None = None,
     contract: Contract | None = None,
     keep_nodes: bool = False,
+    bus: str = DEFAULT_BUS,
 ) -> RunResult:
-    """Run ``spec`` to the end of its scenario; return the metric set (and the recorded arrays)."""
+    """Run ``spec`` to the end of its scenario; return the metric set (and the recorded arrays).
+
+    Parameters
+    ----------
+    spec
+        What to run.
+    trace
+        Write every frame to this log file (any python-can writer's extension).
+    contract
+        The CAN contract (default: the packaged DBC).
+    keep_nodes
+        Return the two nodes in the result.
+    bus
+        The python-can interface of the loop, one of :data:`BUSES`; the results do not depend on it.
+    """
+    if bus not in BUSES:
+        raise ConfigError(f"bus {bus!r}: use one of {', '.join(BUSES)}")
     contract = contract or Contract()
     tcu, emu = build_nodes(spec, contract)
     node: Any = tcu
@@ -130,45 +150,58 @@ def run_closed_loop(
         node = DiagnosticTcu(tcu, UdsConfig(ignore_tester_request=True))
         tester = ScenarioTester(contract, emu.config.scenario.slip_control, emu.config.scenario.slip_target)
     channel = f"tcc-run-{os.getpid()}-{next(_run_ids)}"
-    buses = [can.Bus(interface="virtual", channel=channel, preserve_timestamps=True) for _ in range(2)]
+    buses = [can.Bus(interface=bus, channel=channel, preserve_timestamps=True) for _ in range(2)]
     tcu_bus, emu_bus = buses
     if tester is not None:  # no can_filters: python-can's recv(timeout=0) returns None at the first filtered frame
-        buses.append(can.Bus(interface="virtual", channel=channel, preserve_timestamps=True))
+        buses.append(can.Bus(interface=bus, channel=channel, preserve_timestamps=True))
     recorder = Recorder(contract)
     writer = open_logger(trace, simulated=True) if trace is not None else None
-    # every frame that reaches the bus passes through send_all's listeners: record it there (a third
-    # virtual-bus participant would only add one deep copy per frame)
-    listeners: list[can.Listener] = [_Feed(recorder)] + ([writer] if writer is not None else [])
+    # every frame that reaches the bus is sent here: keep it (decoded into the recorder after the loop,
+    # inside the timed window) and write it to the trace as it goes
+    sent: list[can.Message] = []
+    record: Callable[[can.Message], Any] = sent.append
+    if writer is not None:
+        write = writer.on_message_received
+
+        def record(msg: can.Message) -> None:
+            sent.append(msg)
+            write(msg)
+
     stats = TickStats()
+    add_tick = stats.add
     period = emu.config.tick
     n_ticks = round(emu.config.scenario.duration / period)
-    wall0 = time.perf_counter()
+    perf = time.perf_counter
     diverged_at = math.nan
+    gc.freeze()  # what exists now (nodes, contract, DBC) lives through the run: no collection scans it again
+    wall0 = perf()
     try:
         for k in range(n_ticks):
             now = k * period
-            deliver(emu_bus, emu, now, timestamp=now)
+            deliver_in_process(emu_bus, emu, now)
             try:
                 frames = emu.tick(now)
             except PlantDivergedError:
                 diverged_at = now  # the metrics then cover the run up to here
                 n_ticks = k
                 break
-            send_all(emu_bus, emu, frames, now, listeners)
+            send_in_process(emu_bus, frames, now, record)
             if tester is not None:
-                deliver(buses[2], tester, now, timestamp=now)
-                send_all(buses[2], tester, tester.tick(now), now, listeners)
-            deliver(tcu_bus, node, now, timestamp=now)
-            t0 = time.perf_counter()
+                deliver_in_process(buses[2], tester, now)
+                send_in_process(buses[2], tester.tick(now), now, record)
+            deliver_in_process(tcu_bus, node, now)
+            t0 = perf()
             out = node.tick(now)
-            stats.add(time.perf_counter() - t0)
-            send_all(tcu_bus, node, out, now, listeners)
+            add_tick(perf() - t0)
+            send_in_process(tcu_bus, out, now, record)
         final = tcu.shutdown_frames(n_ticks * period)
-        send_all(tcu_bus, tcu, final, n_ticks * period, listeners)
+        send_in_process(tcu_bus, final, n_ticks * period, record)
+        recorder.feed_all(sent)
     finally:
-        wall = time.perf_counter() - wall0
-        for bus in buses:
-            bus.shutdown()
+        wall = perf() - wall0
+        gc.unfreeze()
+        for b in buses:
+            b.shutdown()
         if writer is not None:
             writer.stop()
     data = recorder.arrays()

@@ -8,8 +8,8 @@
     tcc-study thesis [--quick] [--variant printed|tuned|both]
     tcc-study faults --list
 
-``run`` is the TCU and the plant emulator on python-can's virtual bus in lockstep (the same service
-code as the two console commands, through the DBC and the bus).
+``run`` is the TCU and the plant emulator on an in-process bus in lockstep (the same service code as
+the two console commands, through the DBC and the bus; ``--bus virtual`` for python-can's own).
 """
 
 from __future__ import annotations
@@ -69,7 +69,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         calibration=calibration,
         uds=args.uds,
     )
-    result = run_closed_loop(spec, trace=args.trace, keep_nodes=True)
+    result = run_closed_loop(spec, trace=args.trace, keep_nodes=True, bus=args.bus)
     m = result.metrics
     if result.tcu is not None:
         cal = result.tcu.calibration
@@ -258,7 +258,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="tcc-study", description=__doc__.split("\n\n")[0])
     add_version_option(p)
     sub = p.add_subparsers(dest="command", required=True)
-    r = sub.add_parser("run", help="one closed-loop run on the virtual bus, lockstep")
+    r = sub.add_parser("run", help="one closed-loop run on an in-process bus, lockstep")
     r.add_argument(
         "--controller",
         default="idobc",
@@ -304,6 +304,14 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="command slip control over UDS (extended session, RoutineControl 0x0301, WriteDataByIdentifier "
         "0x0102) instead of TESTER_REQUEST",
+    )
+    from tcc_tools.runner import BUSES, DEFAULT_BUS
+
+    r.add_argument(
+        "--bus",
+        choices=BUSES,
+        default=DEFAULT_BUS,
+        help=f"in-process python-can interface of the loop (default {DEFAULT_BUS}; virtual: python-can's own)",
     )
     r.set_defaults(func=cmd_run)
     from tcc_tools.physical_study import CONDITIONS, STUDY_SET

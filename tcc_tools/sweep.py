@@ -3,7 +3,7 @@ torque-signal error).  The thesis' own study with its readings and variants is `
 (:mod:`tcc_tools.thesis_study`); the physical-disturbance study is ``tcc-study sweep``.
 
 Plants: ``thesis`` -- the thesis' own setup in process (:mod:`tcc_tools.thesis_plant`); ``nonlinear`` --
-the emulator and the TCU over the virtual bus in lockstep (:func:`tcc_tools.runner.run_closed_loop`,
+the emulator and the TCU over the in-process ``tcc-lockstep`` bus (:func:`tcc_tools.runner.run_closed_loop`,
 the same code path as ``tcc-study run``).  Every run is a pure function of its task (seeded), so local
 processes and a Dask cluster (``--scheduler``) give the same results.
 

@@ -18,13 +18,14 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Iterable, Iterator
+from collections.abc import Generator, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import can
 import numpy as np
+from can.io.canutils import CAN_ERR_BUSERROR, CAN_ERR_FLAG
 
 from tcc_tools.metrics import SlipMetrics
 from tcc_tools.recorder import Recorder
@@ -87,9 +88,94 @@ def fd_frame_bits(msg: can.Message) -> tuple[int, int]:
     return arbitration, data_phase
 
 
+def _crc15_table() -> tuple[int, ...]:
+    table = []
+    for byte in range(256):
+        table.append(_crc15([(byte >> i) & 1 for i in range(7, -1, -1)]))
+    return tuple(table)
+
+
+_CRC15_TABLE = _crc15_table()
+"""CRC-15/CAN of each byte from a zero register: :func:`_crc15` a byte at a time."""
+
+
+def _stuff_table() -> tuple[tuple[int, int], ...]:
+    """For each state ``(run 1..4, last bit)`` of :func:`_dynamic_stuff_bits` and each next byte: the
+    state after the byte and the stuff bits in it; indexed ``((run - 1) * 2 + last) * 256 + byte``."""
+    table = []
+    for run0 in range(1, 5):
+        for last0 in (0, 1):
+            for byte in range(256):
+                run, last, stuff = run0, last0, 0
+                for i in range(7, -1, -1):
+                    b = (byte >> i) & 1
+                    if b == last:
+                        run += 1
+                    else:
+                        run, last = 1, b
+                    if run == 5:
+                        stuff += 1
+                        run, last = 1, 1 - b
+                table.append((((run - 1) * 2 + last) * 256, stuff))
+    return tuple(table)
+
+
+_STUFF_TABLE = _stuff_table()
+_STUFF_START = ((1 - 1) * 2 + 1) * 256
+"""Index of the state (run 1, last bit 1) in :data:`_STUFF_TABLE`."""
+
+
+def _classic_bits(msg: can.Message) -> tuple[int, int]:
+    """(SOF..data as an integer, its length in bits) of a classic frame, SOF the most significant bit."""
+    dlc = min(msg.dlc, 8)
+    rtr = 1 if msg.is_remote_frame else 0
+    if msg.is_extended_id:
+        fid = msg.arbitration_id & 0x1FFFFFFF
+        # SOF, 11 base ID bits, SRR, IDE, 18 extension bits, RTR, r1, r0, DLC
+        v = ((fid >> 18) << 27) | (3 << 25) | ((fid & 0x3FFFF) << 7) | (rtr << 6) | dlc
+        n = 39
+    else:
+        # SOF, 11 ID bits, RTR, IDE, r0, DLC
+        v = ((msg.arbitration_id & 0x7FF) << 7) | (rtr << 6) | dlc
+        n = 19
+    if not rtr and dlc:
+        data = bytes(msg.data[:dlc])
+        v = (v << (8 * len(data))) | int.from_bytes(data, "big")
+        n += 8 * len(data)
+    return v, n
+
+
 def frame_wire_bits(msg: can.Message) -> int:
     """Bits on the wire of a classic CAN data/remote frame, with the exact stuff bits, plus the
-    3-bit interframe space (error frames: 20, a nominal flag + delimiter; CAN FD: both phases' bits)."""
+    3-bit interframe space (error frames: 20, a nominal flag + delimiter; CAN FD: both phases' bits).
+
+    The CRC and the stuff bits a byte at a time (:data:`_CRC15_TABLE`, :data:`_STUFF_TABLE`): the same
+    numbers as :func:`frame_wire_bits_reference`, which walks the bits (``tests/test_trace_speed.py``)."""
+    if msg.is_error_frame:
+        return 20
+    if msg.is_fd:
+        return sum(fd_frame_bits(msg))
+    v, n = _classic_bits(msg)
+    # CRC-15 over SOF..data: leading zero bits (the byte padding) leave the zero register as it is
+    crc = 0
+    table = _CRC15_TABLE
+    for byte in v.to_bytes((n + 7) // 8, "big"):
+        crc = ((crc << 8) & 0x7FFF) ^ table[(crc >> 7) ^ byte]
+    v = (v << 15) | crc
+    n += 15
+    # stuff bits over SOF..CRC, from the state (run 1, last 1) behind a padding of alternating bits
+    # ending in 1: it holds no stuff bit, and SOF (0) then starts a run of 1 as it does on the bus
+    pad = -n % 8
+    state, stuff = _STUFF_START, 0
+    stuffing = _STUFF_TABLE
+    for byte in (((0x55 & ((1 << pad) - 1)) << n) | v).to_bytes((n + pad) // 8, "big"):
+        state, k = stuffing[state + byte]
+        stuff += k
+    return n + stuff + 1 + 1 + 1 + 7 + 3  # CRC delim, ACK, ACK delim, EOF, IFS
+
+
+def frame_wire_bits_reference(msg: can.Message) -> int:
+    """:func:`frame_wire_bits` walking the frame's bits one by one (the readable form)."""
     if msg.is_error_frame:
         return 20
     if msg.is_fd:
@@ -129,8 +215,9 @@ class IdStats:
     busy: float = 0.0
     """Seconds of bus time the frames took."""
     fd: int = 0
-    period_hist: np.ndarray = field(default_factory=lambda: np.zeros(N_BINS + 1, dtype=np.int64))
-    jitter_hist: np.ndarray = field(default_factory=lambda: np.zeros(N_BINS + 1, dtype=np.int64))
+    period_hist: dict[int, int] = field(default_factory=dict)
+    """Counts per 10 us bin (0..N_BINS), the bins seen only: a dict update costs less than numpy's."""
+    jitter_hist: dict[int, int] = field(default_factory=dict)
     period_max: float = 0.0
     jitter_max: float = 0.0
 
@@ -139,19 +226,34 @@ class IdStats:
         self.busy += busy
         if self.count > 1:
             period = t - self.last
-            self.period_hist[min(int(max(period, 0.0) / BIN_S), N_BINS)] += 1
-            self.period_max = max(self.period_max, period)
+            i = int((period if period > 0.0 else 0.0) / BIN_S)
+            i = N_BINS if i > N_BINS else i
+            hist = self.period_hist
+            hist[i] = hist.get(i, 0) + 1
+            if period > self.period_max:
+                self.period_max = period
             if nominal:
                 j = abs(period - nominal)
-                self.jitter_hist[min(int(j / BIN_S), N_BINS)] += 1
-                self.jitter_max = max(self.jitter_max, j)
+                i = int(j / BIN_S)
+                i = N_BINS if i > N_BINS else i
+                hist = self.jitter_hist
+                hist[i] = hist.get(i, 0) + 1
+                if j > self.jitter_max:
+                    self.jitter_max = j
         else:
             self.first = t
         self.last = t
 
 
-def _hist_quantile(hist: np.ndarray, q: float, maximum: float) -> float:
-    """Quantile from the histogram: the bin's centre, never above the exact maximum."""
+def _hist_quantile(counts: dict[int, int] | np.ndarray, q: float, maximum: float) -> float:
+    """Quantile from the histogram (counts per bin, or the bins seen with their counts): the bin's
+    centre, never above the exact maximum."""
+    if isinstance(counts, dict):
+        hist = np.zeros(N_BINS + 1, dtype=np.int64)
+        if counts:
+            hist[np.fromiter(counts.keys(), dtype=np.int64)] = np.fromiter(counts.values(), dtype=np.int64)
+    else:
+        hist = counts
     total = int(hist.sum())
     if total == 0:
         return math.nan
@@ -163,6 +265,72 @@ def _install_hint(p: Path) -> str:
     return " (install it: pip install 'python-can[mf4]')" if p.suffix.lower() == ".mf4" else ""
 
 
+_RX_TX = frozenset("rRtT")
+
+
+class _CandumpReader(can.CanutilsLogReader):
+    """python-can's candump ``-L`` reader with the payload parsed by ``bytearray.fromhex``: the same
+    frames (a payload ``fromhex`` refuses goes through python-can's own parsing, errors included)."""
+
+    def __iter__(self) -> Generator[can.Message, None, None]:
+        lines = self.file
+        message = can.Message
+        for line in lines:
+            temp = line.strip()
+            if not temp:
+                continue
+            parts = temp.split()
+            is_rx = True
+            if len(parts) == 4 and parts[3] in _RX_TX:
+                is_rx = parts.pop() in "rR"
+            if len(parts) != 3 or "#" not in parts[2]:
+                yield from self._slow(line)
+                continue
+            timestamp_string, channel_string, frame = parts
+            can_id_string, data = frame.split("#", maxsplit=1)
+            if not data or data[0] in "#rR" or len(data) % 2:
+                yield from self._slow(line)  # FD, remote or odd: python-can's parsing
+                continue
+            can_id = int(can_id_string, 16)
+            if can_id & CAN_ERR_FLAG and can_id & CAN_ERR_BUSERROR:
+                yield from self._slow(line)
+                continue
+            try:
+                data_bin = bytearray.fromhex(data)
+            except ValueError:
+                yield from self._slow(line)
+                continue
+            yield message(
+                timestamp=float(timestamp_string[1:-1]),
+                arbitration_id=can_id & 0x1FFFFFFF,
+                is_extended_id=len(can_id_string) > 3,
+                is_remote_frame=False,
+                is_fd=False,
+                is_rx=is_rx,
+                bitrate_switch=False,
+                error_state_indicator=False,
+                dlc=len(data) // 2,
+                data=data_bin,
+                channel=int(channel_string) if channel_string.isdigit() else channel_string,
+            )
+
+    def _slow(self, line: str) -> Generator[can.Message, None, None]:
+        """One line through python-can's reader."""
+        import io
+
+        reader = can.CanutilsLogReader(io.StringIO(line))
+        try:
+            yield from reader
+        finally:
+            reader.stop()
+
+
+def _open_reader(p: Path) -> Any:
+    if p.suffix.lower() == ".log":
+        return _CandumpReader(str(p))
+    return can.LogReader(str(p))
+
+
 def read_log(path: str | Path, warnings: list[str] | None = None) -> Iterator[can.Message]:
     """Frames of any log python-can reads, streamed.  Any unreadable file is a :class:`ConfigError`
     (one line), never a traceback; a BLF whose header disagrees with its length (truncated, or never
@@ -171,7 +339,7 @@ def read_log(path: str | Path, warnings: list[str] | None = None) -> Iterator[ca
     if not p.is_file():
         raise ConfigError(f"trace {p} does not exist")
     try:
-        reader = can.LogReader(str(p))
+        reader = _open_reader(p)
     except (ImportError, NotImplementedError) as exc:
         raise ConfigError(f"cannot read trace {p}: {exc}{_install_hint(p)}") from exc
     except Exception as exc:  # every reader has its own exceptions (struct.error, BLFParseError, ...)
@@ -273,6 +441,8 @@ class Inspector:
         self.bitrate = bitrate
         self.data_bitrate = data_bitrate
         self.selection = selection or TraceFilter()
+        sel = self.selection
+        self._filtering = not (sel.channels is None and sel.ids is None and sel.start is None and sel.end is None)
         self.channels: dict[str, _Channel] = {}
         self.ids: dict[tuple[str, int, bool], IdStats] = {}
         self.by_kind: dict[tuple[str, int, bool, Classification], int] = {}
@@ -312,24 +482,31 @@ class Inspector:
         self.frames_read += 1
         if self.first_in_file != self.first_in_file:
             self.first_in_file = t
-        if t < self._last_t_in_file:
+        last = self._last_t_in_file
+        if t < last:
             self.backwards += 1
-            self.backwards_max = max(self.backwards_max, self._last_t_in_file - t)
+            self.backwards_max = max(self.backwards_max, last - t)
             if self._backwards_first is None:
-                self._backwards_first = (self.frames_read, self._last_t_in_file, t)
-        self._last_t_in_file = max(self._last_t_in_file, t)
-        if not self._selected(msg, t):
+                self._backwards_first = (self.frames_read, last, t)
+        else:
+            self._last_t_in_file = t  # max(last, t)
+        if self._filtering and not self._selected(msg, t):
             return
         self.frames += 1
         if self.t0 != self.t0:
             self.t0 = t
-        self.t1 = max(self.t1, t) if self.t1 == self.t1 else t
-        name = channel_name(msg)
+        t1 = self.t1
+        self.t1 = (t if t > t1 else t1) if t1 == t1 else t
+        raw = msg.channel
+        name = "-" if raw is None else str(raw)  # channel_name
         ch = self.channels.get(name)
         if ch is None:
             ch = self.channels[name] = _Channel(self.contract)
         ch.frames += 1
-        busy = frame_wire_time(msg, self.bitrate, self.data_bitrate)
+        if msg.is_fd and not msg.is_error_frame:
+            busy = frame_wire_time(msg, self.bitrate, self.data_bitrate)
+        else:
+            busy = frame_wire_bits(msg) / self.bitrate
         ch.busy += busy
         if msg.is_error_frame:
             # counted and on the bus, but no data row and nothing to decode

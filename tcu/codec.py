@@ -42,6 +42,7 @@ from typing import Any
 import can
 import cantools
 import cantools.database
+from cantools.database import conversion as cantools_conversion
 from e2e import crc as e2e_crc
 from e2e import p01
 
@@ -116,17 +117,25 @@ class FramePayload(bytearray):
 
 class PackedLayout:
     """A message's signals packed into one Python int: what cantools does through bitstruct, without its
-    per-call dictionaries and format objects (encode 1.8x, decode 1.7x faster on an 8-byte frame,
-    measured by ``tools/bench.py``).  Scaling is cantools' own conversion object per signal, so values and rounding
-    are identical (``tests/test_codec.py`` compares both on random payloads); only the bit packing is
-    here.  Built for messages whose signals are all little-endian (Intel) integers and not multiplexed;
-    :meth:`of` returns None for any other message, which then goes through cantools."""
+    per-call dictionaries and format objects.  Scaling follows cantools' own conversion object per
+    signal, so values and rounding are identical (``tests/test_codec.py`` compares both on random
+    payloads); only the bit packing is here.  Built for messages whose signals are all little-endian
+    (Intel) integers and not multiplexed; :meth:`of` returns None for any other message, which then goes
+    through cantools.
 
-    __slots__ = ("fields", "length")
+    :meth:`encode` and :meth:`decode` walk the fields; :attr:`pack` and :attr:`unpack` do the same for
+    this one message as straight-line code generated once from the fields (:func:`_generate`): each
+    signal's shift, mask, sign and scaling written out, the scaling of cantools' linear and identity
+    conversions inlined with the same operations in the same order (other conversions are called).
+    The codec uses the generated pair; both pairs give the same bytes and values
+    (``tests/test_kernels.py`` against cantools)."""
+
+    __slots__ = ("fields", "length", "pack", "unpack")
 
     def __init__(self, fields: tuple[tuple[str, int, int, int, Any], ...], length: int) -> None:
         self.fields = fields  # (name, start bit, mask, sign bit or 0, cantools conversion)
         self.length = length
+        self.pack, self.unpack = _generate(fields, length)
 
     @classmethod
     def of(cls, message: Any) -> PackedLayout | None:
@@ -162,6 +171,108 @@ class PackedLayout:
         return out
 
 
+def _numeric(conv: Any) -> Any:
+    """The conversion that does a signal's numeric scaling: a value table's inner one (cantools'
+    ``NamedSignalConversion`` delegates numbers to it), else the conversion itself."""
+    if type(conv) is cantools_conversion.NamedSignalConversion:
+        return getattr(conv, "_conversion", conv)
+    return conv
+
+
+def _raw_lines(i: int, conv: Any, ns: dict[str, Any]) -> tuple[list[str], str]:
+    """Source lines turning ``v`` (physical) into ``raw`` for field ``i``, and the expression turning
+    ``r{i}`` (raw) into the physical value: cantools' ``numeric_scaled_to_raw`` / ``raw_to_scaled`` of
+    its identity, linear and integer-linear conversions, the same operations in the same order; any
+    other conversion object is called."""
+    num = _numeric(conv)
+    kind = type(num)
+    ns[f"_c{i}"] = conv
+    ns[f"_sc{i}"], ns[f"_off{i}"] = getattr(num, "scale", 1), getattr(num, "offset", 0)
+    if kind is cantools_conversion.IdentityConversion and not num.is_float:
+        return ["    raw = round(v)"], f"r{i}"
+    if kind is cantools_conversion.LinearConversion and not num.is_float:
+        return [f"    raw = round((v - _off{i}) / _sc{i})"], f"r{i} * _sc{i} + _off{i}"
+    if kind is cantools_conversion.LinearIntegerConversion:
+        lines = [
+            f"    raw = v - _off{i}",
+            f"    q, rem = divmod(raw, _sc{i})",
+            f"    raw = round(q if rem == 0 else raw / _sc{i})",
+        ]
+        return lines, f"r{i} * _sc{i} + _off{i}"
+    return [f"    raw = _c{i}.numeric_scaled_to_raw(v)"], f"_c{i}.raw_to_scaled(r{i}, False)"
+
+
+def _pack_lines(fields: tuple[tuple[str, int, int, int, Any], ...], ns: dict[str, Any], value: Any) -> list[str]:
+    """Source lines packing every field into ``word``; ``value(i)`` is the expression of field ``i``'s
+    physical value."""
+    ns["_ValueError"] = ValueError
+    lines = ["    word = 0"]
+    for i, (name, start, mask, sign, conv) in enumerate(fields):
+        ns[f"_n{i}"] = name
+        raw, _ = _raw_lines(i, conv, ns)
+        hi = mask >> 1 if sign else mask
+        lines += [
+            f"    v = {value(i)}",
+            *raw,
+            f"    if not ({-sign} <= raw <= {hi}):",
+            f"        raise _ValueError(f'signal {{_n{i}}}: raw value {{raw}} does not fit')",
+            f"    word |= (raw & {mask}) << {start}",
+        ]
+    return lines
+
+
+def _compile(lines: list[str], ns: dict[str, Any], name: str) -> Any:
+    exec("\n".join(lines) + "\n", ns)  # source generated from the DBC's fields, nothing else
+    return ns[name]
+
+
+def _generate(fields: tuple[tuple[str, int, int, int, Any], ...], length: int) -> tuple[Any, Any]:
+    """``(pack, unpack)`` for one message: :meth:`PackedLayout.encode` / :meth:`PackedLayout.decode`
+    written out for these fields (:func:`_raw_lines`) and compiled once."""
+    ns: dict[str, Any] = {}
+    enc = ["def pack(values):", *_pack_lines(fields, ns, lambda i: f"values[_n{i}]")]
+    enc.append(f"    return word.to_bytes({length}, 'little')")
+    dec = ["def unpack(data):", "    word = int.from_bytes(data, 'little')"]
+    items = []
+    for i, (_name, start, mask, sign, conv) in enumerate(fields):
+        _, scaled = _raw_lines(i, conv, ns)
+        dec.append(f"    r{i} = (word >> {start}) & {mask}")
+        if sign:
+            dec += [f"    if r{i} & {sign}:", f"        r{i} -= {mask + 1}"]
+        items.append(f"_n{i}: {scaled}")
+    dec.append("    return {" + ", ".join(items) + "}")
+    return _compile(enc, ns, "pack"), _compile(dec, ns, "unpack")
+
+
+def _generate_build(spec: MessageSpec, tx: Transmitter) -> Any:
+    """``build(values, counter) -> bytes`` for one message of ``tx``: what :meth:`Transmitter.payload`
+    does before the CRC -- every signal clamped into its DBC range (a non-finite value to its start
+    value, each clamp counted on ``tx.clamped``), the alive counter and a zero CRC put in (E2E), then
+    packed -- as straight-line code compiled once."""
+    assert spec.layout is not None
+    fields = spec.layout.fields
+    ns: dict[str, Any] = {"_inf": math.inf, "_ninf": -math.inf, "_tx": tx}
+    lines = ["def build(values, counter):", "    get = values.get"]
+    for i, (name, _start, _mask, _sign, _conv) in enumerate(fields):
+        lo, hi = spec.ranges[name]
+        ns[f"_n{i}"], ns[f"_lo{i}"], ns[f"_hi{i}"], ns[f"_s{i}"] = name, lo, hi, spec.start_values[name]
+        lines += [
+            f"    x{i} = get(_n{i}, _s{i})",
+            f"    if not _lo{i} <= x{i} <= _hi{i}:  # also NaN",
+            f"        x{i} = _s{i} if x{i} != x{i} or x{i} in (_inf, _ninf) else (_lo{i} if x{i} < _lo{i} else _hi{i})",
+            "        _tx.clamped += 1",
+        ]
+    if spec.e2e:
+        for i, f in enumerate(fields):
+            if f[0] == spec.counter_signal:
+                lines.append(f"    x{i} = counter")
+            elif f[0] == spec.crc_signal:
+                lines.append(f"    x{i} = 0")
+    lines += _pack_lines(fields, ns, lambda i: f"x{i}")
+    lines.append(f"    return word.to_bytes({spec.layout.length}, 'little')")
+    return _compile(lines, ns, "build")
+
+
 @dataclass
 class MessageSpec:
     """Everything the codec derived from the DBC for one message."""
@@ -186,7 +297,7 @@ class MessageSpec:
     def encode(self, values: dict[str, float]) -> bytes:
         """Physical values (every signal given) -> payload; raises on values that do not fit."""
         if self.layout is not None:
-            return self.layout.encode(values)
+            return self.layout.pack(values)
         return bytes(self.message.encode(values, scaling=True, strict=False))
 
     def decode(self, data: bytes | bytearray) -> dict[str, float]:
@@ -194,7 +305,7 @@ class MessageSpec:
         if self.layout is not None:
             if len(data) != self.length:
                 raise ValueError(f"{self.name}: {len(data)} bytes, not {self.length}")
-            return self.layout.decode(data)
+            return self.layout.unpack(data)
         return dict(self.message.decode(bytes(data), decode_choices=False, scaling=True))
 
     @property
@@ -359,6 +470,7 @@ class Transmitter:
             for n, spec in self.specs.items()
         }
         self._counters = dict.fromkeys(self.specs, COUNTER_MODULO - 1)  # first frame carries 0
+        self._build = {n: _generate_build(spec, self) for n, spec in self.specs.items() if spec.layout is not None}
         self.keys = keys
         self._secoc: dict[str, secoc_mod.SecOCSender] = {}
         if keys is not None:
@@ -380,6 +492,21 @@ class Transmitter:
         """Encode ``values`` (physical units) of message ``name``; counter and CRC (and, with SecOC,
         freshness and MAC) filled in."""
         spec = self.specs[name]
+        build = self._build.get(name)
+        if build is not None:
+            counter = 0
+            if spec.e2e:
+                counter = (self._counters[name] + 1) % COUNTER_MODULO
+                self._counters[name] = counter
+            try:
+                raw = bytearray(build(values, counter))
+            except Exception:
+                self.encode_errors += 1
+                raw = bytearray(spec.length)
+            if spec.e2e:
+                p01.e2e_p01_protect(raw, spec.data_id or 0, increment_counter=False)
+            sender = self._secoc.get(name)
+            return bytes(raw) if sender is None else sender.protect(raw)
         data: dict[str, float] = {}
         get = values.get
         for sig, lo, hi, start in self._signals[name]:

@@ -5,6 +5,8 @@
   missed ticks instead of bursting to catch up, counts them, and the node gets the real elapsed time.
 * :func:`deliver` / :class:`LockstepScheduler` -- simulated time: one tick per received trigger frame
   (the TCU ticks on each sensor sample), time = samples x period.  Deterministic, faster than real time.
+* :func:`deliver_in_process` / :func:`send_in_process` -- the same delivery for a loop whose every node
+  and bus live in one process (``tcc_tools.runner``): no clock reads, no error handling per frame.
 
 Nodes have ``on_frame(msg, now)`` and ``tick(now) -> frames``; nothing below reads a clock.
 
@@ -133,6 +135,41 @@ def deliver(
         n += 1
         if waiting and until is not None and until(msg):
             waiting = False
+
+
+def deliver_in_process(bus: can.BusABC, node: Node, now: float) -> int:
+    """Feed every queued frame of an in-process bus to ``node``, stamped ``now`` and marked received.
+
+    For a lockstep loop in one process (``tcc-lockstep`` or python-can's ``virtual``): no clock is read
+    and no error is caught per frame, since an in-process ``recv(timeout=0)`` returns at once and raises
+    only on a bus that was shut down.  Otherwise :func:`deliver` with ``timestamp=now`` and no
+    listeners.  Returns the number of frames fed."""
+    recv, on_frame = bus.recv, node.on_frame
+    n = 0
+    msg = recv(0.0)
+    while msg is not None:
+        msg.timestamp = now
+        on_frame(msg, now)
+        msg.is_rx = True
+        n += 1
+        msg = recv(0.0)
+    return n
+
+
+def send_in_process(
+    bus: can.BusABC, frames: Iterable[can.Message], now: float, record: Callable[[can.Message], Any]
+) -> None:
+    """Send ``frames`` on an in-process bus, each stamped ``now`` and marked transmitted, then handed to
+    ``record`` (e.g. ``list.append``; the frame itself, so it must not change afterwards).
+
+    :func:`send_all` for a lockstep loop in one process: an in-process ``send`` fails only on a bus
+    that was shut down, so a failure is raised instead of reported to the node."""
+    send = bus.send
+    for msg in frames:
+        msg.timestamp = now
+        msg.is_rx = False
+        send(msg)
+        record(msg)
 
 
 class RealtimeScheduler:

@@ -17,13 +17,15 @@ from tcu.params import ActuatorParams
 class ActuatorModel:
     """``p_pred = lag(delay(p_cmd))``, discretised exactly for a held command; ``step`` takes dt (s)."""
 
-    __slots__ = ("_line", "params", "pressure", "tick")
+    __slots__ = ("_a", "_dt", "_line", "params", "pressure", "tick")
 
     def __init__(self, params: ActuatorParams, tick: float = 1e-3) -> None:
         self.params = params
         self.tick = tick
         self.pressure = 0.0
         self._line: deque[float] = deque()
+        self._dt = math.nan
+        self._a = 0.0
 
     def reset(self, pressure: float) -> None:
         """Start in steady state at ``pressure`` Pa."""
@@ -36,7 +38,10 @@ class ActuatorModel:
         if line:
             line.append(command)
             command = line.popleft()
-        a = math.exp(-dt / self.params.time_constant)
+        if dt != self._dt:  # the lag's coefficient, computed again only when dt changes
+            self._a = math.exp(-dt / self.params.time_constant)
+            self._dt = dt
+        a = self._a
         self.pressure = a * self.pressure + (1.0 - a) * command
         return self.pressure
 
@@ -46,18 +51,23 @@ class ActuatorLead:
     torque request: cancels the apply circuit's lag pole ``tau`` up to ``1/(alpha tau)``, where the gain
     levels off at ``1/alpha`` so speed noise is not amplified without bound.  Unity at steady state."""
 
-    __slots__ = ("alpha", "tau", "y")
+    __slots__ = ("_a", "_dt", "alpha", "tau", "y")
 
     def __init__(self, tau: float, alpha: float) -> None:
         self.tau = tau
         self.alpha = alpha
         self.y = 0.0
+        self._dt = math.nan
+        self._a = 0.0
 
     def reset(self, u: float) -> None:
         """Steady state for a constant request ``u``."""
         self.y = u
 
     def step(self, u: float, dt: float) -> float:
-        a = math.exp(-dt / (self.alpha * self.tau))
+        if dt != self._dt:
+            self._a = math.exp(-dt / (self.alpha * self.tau))
+            self._dt = dt
+        a = self._a
         self.y = a * self.y + (1.0 - a) * u  # the low-pass part, exact for a held input
         return u / self.alpha - (1.0 / self.alpha - 1.0) * self.y

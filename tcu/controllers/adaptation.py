@@ -157,6 +157,8 @@ class ClutchAdaptation:
         self._slope_var0 = (gain_sigma * nominal.torque_per_pa) ** 2
         """Prior variance of the slope, (N·m/Pa)²."""
         self._filters = [_Lp(self.wc) for _ in range(4)]  # engine torque, pump torque, omega_p, pressure
+        self._dt = math.nan
+        self._a = self._a_slow = 0.0
         self.calibration = nominal
         self.reset(nominal)
 
@@ -188,10 +190,22 @@ class ClutchAdaptation:
             return self.calibration
         f_te, f_tp, f_wp, f_p = self._filters
         wp_prev = f_wp.y
-        te = f_te.step(engine_torque, dt)
-        tp = f_tp.step(self.map.pump_torque(omega_p, omega_t), dt)
-        wp = f_wp.step(omega_p, dt)
-        p = f_p.step(pressure, dt)
+        if dt != self._dt:  # the filters' coefficients (_Lp.step's), computed again only when dt changes
+            self._dt = dt
+            self._a = math.exp(-self.wc * dt)
+            self._a_slow = math.exp(-self.slow_w * dt)
+        a = self._a
+        b = 1.0 - a
+        tp_in = self.map.pump_torque(omega_p, omega_t)
+        # _Lp.step for the four filters (one cut-off): the first sample starts the filter
+        y = f_te.y
+        f_te.y = te = engine_torque if y != y else a * y + b * engine_torque
+        y = f_tp.y
+        f_tp.y = tp = tp_in if y != y else a * y + b * tp_in
+        y = wp_prev
+        f_wp.y = wp = omega_p if y != y else a * y + b * omega_p
+        y = f_p.y
+        f_p.y = p = pressure if y != y else a * y + b * pressure
         if not learn or wp_prev != wp_prev or p <= self.nominal.kiss_pa:
             return self.calibration
         torque = te - tp - self.j_pump * (wp - wp_prev) / dt  # (2.6) solved for the clutch torque
@@ -222,7 +236,7 @@ class ClutchAdaptation:
         samples where the pressure moved as the engine torque asks (``x / z`` within the gain band) count.  The
         update is the recursive form, each sample weighted per correlation time of the filtered signals,
         from the prior's information."""
-        a = math.exp(-self.slow_w * dt)
+        a = self._a_slow if dt == self._dt else math.exp(-self.slow_w * dt)
         for i, v in enumerate((p, torque, te)):
             m = self._slow[i]
             self._slow[i] = v if m != m else a * m + (1.0 - a) * v

@@ -8,7 +8,9 @@ with the reason (rank, stability), the way python-control's ``statefbk`` does.
 from __future__ import annotations
 
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass
+from operator import mul
 from typing import Literal
 
 import control
@@ -97,10 +99,85 @@ class RegulatorDesign:
             u = u - self.B_pinv_W @ d
         return np.asarray(u)
 
+    def affine(self) -> AffineLaw:
+        """:meth:`law` with its steady state solved once: the coefficients of (4.12) / (5.43).
+
+        ``u_ss`` and ``z_ss`` are linear in ``(x, r, d, w)`` and an affine term, so, with ``T = M_u + K_c
+        M_z`` (``M_u``, ``M_z`` the rows of ``M^-1`` giving ``u_ss`` and ``z_ss``) and ``R_x`` the
+        right-hand side's dependence on ``x`` through ``m = w_hat^T x``,
+
+            K = K_c V^T - T R_x,   N = T [0; I],   B_d = T [V^T W; 0] (steady) or B^+ W (pinv),
+            k_w = -T [V^T G_k; 0],   u_e = -T [V^T e; 0]
+
+        and the law is ``u = u_e - K x + N r - B_d d + k_w w - K_i xi``.
+        """
+        nr = self.n_reach
+        T = self.M_inv[nr:] + self.K_c @ self.M_inv[:nr]
+        n = self.V.shape[0]
+        if self.w_hat is not None:
+            R_x = -np.vstack((np.outer(self.A_cm, self.w_hat), np.outer(self.Crw, self.w_hat)))
+        else:
+            R_x = np.zeros((T.shape[1], n))
+        T_top = T[:, :nr]
+        B_d = T_top @ self.VtW if self.cancellation == "steady" else self.B_pinv_W
+        return AffineLaw(
+            K=_rows(self.K_c @ self.V.T - T @ R_x),
+            N=_rows(T[:, nr:]),
+            B_d=_rows(B_d),
+            k_w=tuple(float(v) for v in -(T_top @ self.VtGk)),
+            u_e=tuple(float(v) for v in -(T_top @ self.Vte)),
+            K_i=_rows(self.K_i),
+        )
+
     def known_input_gain(self) -> float:
         """Steady-state ``du/dw`` of the law: how much input one unit of the measured input needs."""
         rhs = np.concatenate((-self.VtGk, np.zeros(self.M_inv.shape[0] - self.n_reach)))
         return float((self.M_inv @ rhs)[self.n_reach])
+
+
+def _rows(a: FloatArray | np.ndarray) -> tuple[tuple[float, ...], ...]:
+    return tuple(tuple(float(v) for v in row) for row in np.atleast_2d(a))
+
+
+@dataclass(frozen=True)
+class AffineLaw:
+    """The regulator law of :class:`RegulatorDesign` in plain floats (see :meth:`RegulatorDesign.affine`):
+
+        u = u_e - K x + N r - B_d d + k_w w - K_i xi                                  (4.12), (5.43)
+
+    Rows per input; each sum runs left to right.  numpy's ``@`` does not (an optimised BLAS reorders
+    and fuses the sums), so it agrees with :meth:`RegulatorDesign.law` to rounding, not bit for bit.
+    """
+
+    K: tuple[tuple[float, ...], ...]
+    N: tuple[tuple[float, ...], ...]
+    B_d: tuple[tuple[float, ...], ...]
+    k_w: tuple[float, ...]
+    u_e: tuple[float, ...]
+    K_i: tuple[tuple[float, ...], ...]
+
+    def __call__(
+        self,
+        x: Sequence[float],
+        r: Sequence[float],
+        d: Sequence[float],
+        w: float = 0.0,
+        xi: Sequence[float] | None = None,
+    ) -> list[float]:
+        """Input ``u`` (one value per input) for the arguments of :meth:`RegulatorDesign.law`."""
+        out = []
+        for i, u_e in enumerate(self.u_e):
+            u = (
+                u_e
+                - sum(map(mul, self.K[i], x))
+                + sum(map(mul, self.N[i], r))
+                - sum(map(mul, self.B_d[i], d))
+                + self.k_w[i] * w
+            )
+            if xi is not None:
+                u -= sum(map(mul, self.K_i[i], xi))
+            out.append(u)
+        return out
 
 
 def design_regulator(

@@ -49,12 +49,14 @@ class FirstOrderFilter:
 class ScalarRls:
     """RLS (5.31)-(5.35) for ``z = phi theta`` with forgetting factor ``lam`` (per 1 ms of time)."""
 
-    __slots__ = ("lam", "p", "p0", "theta", "theta0")
+    __slots__ = ("_dt", "_lam_dt", "lam", "p", "p0", "theta", "theta0")
 
     def __init__(self, sigma: float = 1e9, lam: float = 0.95, theta0: float = 0.0) -> None:
         self.p0 = sigma
         self.lam = lam
         self.theta0 = theta0
+        self._dt = math.nan
+        self._lam_dt = lam
         self.reset()
 
     def reset(self) -> None:
@@ -62,7 +64,10 @@ class ScalarRls:
         self.theta = self.theta0  # (5.34)
 
     def step(self, z: float, phi: float, dt: float = 1e-3) -> float:
-        lam = self.lam ** (dt / 1e-3)
+        if dt != self._dt:  # the forgetting factor over dt, computed again only when dt changes
+            self._lam_dt = self.lam ** (dt / 1e-3)
+            self._dt = dt
+        lam = self._lam_dt
         e = z - phi * self.theta  # (5.31)
         k = self.p * phi / (lam + phi * self.p * phi)
         self.theta += k * e  # (5.32)

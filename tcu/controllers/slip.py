@@ -113,6 +113,9 @@ class ControllerConfig:
     nominal actuator lag: it cancels the lag's pole up to 1/(alpha tau); 1 disables it."""
     adaptation: bool = True
     """Learn the clutch's torque per Pa and kiss point in a held slip."""
+    kernels: bool = True
+    """Run the cores' plain-float kernels (``step_floats``) in the 1 ms loop; ``False`` runs their numpy
+    reference (``step`` on arrays).  They agree to rounding (``tests/test_controller_kernels.py``)."""
 
     def __post_init__(self) -> None:
         for name in ("slip_pole", "svf_pole", "dopc_q_over_r", "pi_bandwidth", "pi_damping", "rate_limit"):
@@ -167,8 +170,11 @@ def physical_core(name: ControllerName, model: LinearModel, cfg: ControllerConfi
     poles = [-cfg.slip_pole, _stator_pole(model)]
     known = model.G_w[:, 0] if cfg.feedforward else None  # ENGINE_TORQUE on the pump shaft
     integral = [-cfg.integral_pole] if cfg.integral_pole > 0 else None
+    kernel = cfg.kernels
     if name == "ddobc":
-        return DDobcCore(model, PHYSICAL_W, C_r, poles, list(cfg.observer_poles), cfg.cancellation, known, integral)
+        return DDobcCore(
+            model, PHYSICAL_W, C_r, poles, list(cfg.observer_poles), cfg.cancellation, known, integral, kernel
+        )
     if name == "idobc":
         return IDobcCore(
             model,
@@ -183,11 +189,12 @@ def physical_core(name: ControllerName, model: LinearModel, cfg: ControllerConfi
             cfg.cancellation,
             known,
             integral,
+            kernel,
         )
     if name == "dopc":
-        return DopcCore(model, C_r, cfg.dopc_q_over_r, cfg.dopc_mu, known)
+        return DopcCore(model, C_r, cfg.dopc_q_over_r, cfg.dopc_mu, known, kernel)
     if name == "pi":
-        return PiCore(model, C_r, cfg.pi_bandwidth, cfg.pi_damping)
+        return PiCore(model, C_r, cfg.pi_bandwidth, cfg.pi_damping, kernel)
     raise ConfigError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}")
 
 
@@ -252,6 +259,9 @@ class SlipController:
 
     def __post_init__(self) -> None:
         self._slip_gain = float(-(SLIP_ROW @ self.model.B)[0])
+        builtin = isinstance(self.core, (DDobcCore, IDobcCore, DopcCore, PiCore))
+        self._kernel = builtin and self.core.kernel  # a plugged core has its own step only
+        self._is_pi = isinstance(self.core, PiCore)
 
     @property
     def code(self) -> int:
@@ -329,18 +339,23 @@ class SlipController:
             te_valid = math.isfinite(engine_torque)
             if te_valid:
                 self._te = engine_torque
-            u = self.core.step(
-                np.array([omega_p, omega_t]),
-                np.array([slip_target]),
-                np.array([self._applied]),
-                self._limit,
-                dt,
-                w=self._w(),
-            )
+            w = self._w()
+            if self._kernel:
+                u0 = self.core.step_floats((omega_p, omega_t), (slip_target,), (self._applied,), self._limit, dt, w)[0]
+            else:
+                u = self.core.step(
+                    np.array([omega_p, omega_t]),
+                    np.array([slip_target]),
+                    np.array([self._applied]),
+                    self._limit,
+                    dt,
+                    w=w,
+                )
+                u0 = float(u[0])
             ff = self._lead(engine_torque, dt)
-            if isinstance(self.core, PiCore):
+            if self._is_pi:
                 ff += self._pi_feedforward(omega_p, slip_target)
-            request = float(u[0]) + ff
+            request = u0 + ff
             if self.lead is not None:
                 request = self.lead.step(request, dt)
             out = self.stage.step(request, dt, drive=omega_p >= omega_t)
@@ -368,12 +383,14 @@ class SlipController:
 
     def _disturbance(self, dt: float) -> float:
         core = self.core
-        d = core.record.d_hat
         if isinstance(core, (DDobcCore, IDobcCore)):
-            slip_acc = float(d[0] - d[1])  # C_s W d
-            value = slip_acc / self._slip_gain
-        elif isinstance(core, DopcCore):
-            value = -float((core._gain_for(dt) @ d)[0])  # the clutch torque the estimate commands
+            d = core.d_values
+            value = (d[0] - d[1]) / self._slip_gain  # C_s W d
+        elif isinstance(core, DopcCore):  # the clutch torque the estimate commands
+            if self._kernel:
+                value = -sum(g * v for g, v in zip(core.gain_rows(dt)[0], core.d_values, strict=True))
+            else:
+                value = -float((core._gain_for(dt) @ core.d_hat)[0])
         else:
             value = float(-(core.g_pinv @ (core.ki * core.integral))[0]) if core.integral.size else 0.0
         return value if math.isfinite(value) else 0.0
