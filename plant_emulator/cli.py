@@ -2,7 +2,7 @@
 a TCU over CAN (SocketCAN, any python-can adapter, or python-can's virtual bus).
 
     plant-emulator [run] [bus options] [--scenario NAME|FILE] [--level PCT] [--seed N] ...
-    plant-emulator figures --out DIR      # the thesis' Figures 2.2-2.4 from this model
+    plant-emulator figures --out DIR      # the thesis' Figure 2.4 (its disturbance) from this model
 """
 
 from __future__ import annotations

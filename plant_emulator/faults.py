@@ -31,7 +31,7 @@ from __future__ import annotations
 import math
 import random
 from collections import Counter, deque
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -255,187 +255,218 @@ class SensorFaults:
             self._counts[id(sensor)] = (sensor.edges_suppressed, sensor.edges_added)
 
 
-@dataclass
-class Injector:
-    contract: Contract
-    specs: tuple[dict[str, Any], ...]
-    seed: int
-    injected: Counter[str] = field(default_factory=Counter)
+Frames = list[can.Message]
+Handler = Callable[[int, dict[str, Any], Frames, Frames, float], Frames]
+"""``(spec index, spec, frames, added, now) -> frames``: one fault kind's step; it may append to ``added``."""
 
-    def __post_init__(self) -> None:
-        self.rng = random.Random(self.seed * 7919 + 17)
-        c = self.contract
-        self.speed_id = c.spec("SPEED_SENSORS").frame_id
-        self.tcu_inputs = c.rx_ids("TCU")
-        self.known = set(c.by_id)
-        self.history: deque[tuple[float, can.Message]] = deque(maxlen=2000)
+
+class LinkFaults:
+    """What the bus does to the emulator's own frames: loss (``drop``, ``sensor_stop``), latency
+    (``delay``) and corruption (``corrupt``, ``bad_after``)."""
+
+    def __init__(self, contract: Contract, rng: random.Random, injected: Counter[str]) -> None:
+        self.contract = contract
+        self.rng = rng
+        self.injected = injected
+        self.speed_id = contract.spec("SPEED_SENSORS").frame_id
+        self.tcu_inputs = contract.rx_ids("TCU")
         self._burst_left = 0
         self._next: dict[int, float] = {}
-        self._flood_acc: dict[int, float] = {}
-        self._done: set[int] = set()
         self._held: list[tuple[float, int, can.Message]] = []
-        self._frozen: dict[str, float] | None = None
-        self._frozen_counter: int | None = None
-        self._last_input: dict[int, can.Message] = {}
-        self._speed_tx = Transmitter(self.contract, ["SPEED_SENSORS"])
-        self._forger = Transmitter(self.contract, ["SPEED_SENSORS"])
-        self._forger._counters["SPEED_SENSORS"] = self.rng.randrange(15)
-        self._speed_spec = self.contract.spec("SPEED_SENSORS")
-        for s in self.specs:
-            if s.get("kind") not in FRAME_KINDS:
-                raise ConfigError(f"unknown frame fault kind {s.get('kind')!r}")
+        self.handlers: dict[str, Handler] = {
+            "drop": self.drop,
+            "delay": self.delay,
+            "sensor_stop": self.sensor_stop,
+            "corrupt": self.corrupt,
+            "bad_after": self.bad_after,
+        }
 
-    @staticmethod
-    def _active(s: dict[str, Any], now: float) -> bool:
-        return float(s.get("start", 0.0)) <= now < float(s.get("end", float("inf")))
+    def drop(self, i: int, s: dict[str, Any], frames: Frames, _: Frames, now: float) -> Frames:
+        kept = []
+        for m in frames:
+            every = float(s.get("burst_every", 0.0))
+            if every and now >= self._next.get(i, every):
+                self._next[i] = now + every
+                self._burst_left = int(s.get("burst", 0))
+            if self._burst_left > 0 and m.arbitration_id == self.speed_id:
+                self._burst_left -= 1
+                self.injected["drop_burst"] += 1
+            elif self.rng.random() < float(s.get("pct", 0.0)) / 100.0:
+                self.injected["drop"] += 1
+            else:
+                kept.append(m)
+        return kept
 
-    def emulator(self, frames: list[can.Message], now: float) -> list[can.Message]:
-        out: list[can.Message] = []
+    def delay(self, i: int, s: dict[str, Any], frames: Frames, _: Frames, now: float) -> Frames:
+        """Hold speed frames for ``ms`` (+ uniform jitter): late data, and reordering with jitter."""
+        keep = []
         for m in frames:
             if m.arbitration_id == self.speed_id:
-                self.history.append((now, m))
-        for i, s in enumerate(self.specs):
-            if not self._active(s, now):
-                continue
-            kind = s["kind"]
-            if kind == "drop":
-                kept = []
-                for m in frames:
-                    every = float(s.get("burst_every", 0.0))
-                    if every and now >= self._next.get(i, every):
-                        self._next[i] = now + every
-                        self._burst_left = int(s.get("burst", 0))
-                    if self._burst_left > 0 and m.arbitration_id == self.speed_id:
-                        self._burst_left -= 1
-                        self.injected["drop_burst"] += 1
-                    elif self.rng.random() < float(s.get("pct", 0.0)) / 100.0:
-                        self.injected["drop"] += 1
-                    else:
-                        kept.append(m)
-                frames = kept
-            elif kind == "delay":
-                # hold speed frames for ms (+ uniform jitter) ticks: late data, and reordering with jitter
-                keep = []
-                for m in frames:
-                    if m.arbitration_id == self.speed_id:
-                        lag = float(s.get("ms", 0.0)) + self.rng.uniform(0.0, float(s.get("jitter_ms", 0.0)))
-                        self._held.append((now + lag * 1e-3, len(self._held), m))
-                        self.injected["delay"] += 1
-                    else:
-                        keep.append(m)
-                due = sorted((x for x in self._held if x[0] <= now + 1e-9), key=lambda x: x[0])
-                self._held = [x for x in self._held if x[0] > now + 1e-9]
-                frames = keep + [m for _t, _n, m in due]
-            elif kind in ("stale", "dropout", "glitch", "frozen_counter"):
-                frames = [self._rewrite(kind, s, i, m, now) if m.arbitration_id == self.speed_id else m for m in frames]
-            elif kind == "sensor_stop":
-                n = len(frames)
-                frames = [m for m in frames if m.arbitration_id != self.speed_id]
-                self.injected["sensor_stop"] += n - len(frames)
-            elif kind == "corrupt":
-                for m in frames:
-                    if m.arbitration_id in self.tcu_inputs and self.rng.random() < float(s.get("pct", 0.0)) / 100:
-                        data = bytearray(m.data)
-                        bit = self.rng.randrange(len(data) * 8)
-                        data[bit // 8] ^= 1 << (bit % 8)
-                        m.data = data
-                        self.injected["corrupt"] += 1
-            elif kind == "replay" and now >= self._next.get(i, 0.0):
-                self._next[i] = now + float(s.get("every", 0.05))
-                age = float(s.get("age", 0.2))
-                old = next((m for t, m in self.history if t >= now - age), None)
-                if old is not None and now - age >= self.history[0][0]:
-                    out.append(
-                        can.Message(
-                            arbitration_id=old.arbitration_id, data=bytes(old.data), is_extended_id=False, timestamp=now
-                        )
+                lag = float(s.get("ms", 0.0)) + self.rng.uniform(0.0, float(s.get("jitter_ms", 0.0)))
+                self._held.append((now + lag * 1e-3, len(self._held), m))
+                self.injected["delay"] += 1
+            else:
+                keep.append(m)
+        due = sorted((x for x in self._held if x[0] <= now + 1e-9), key=lambda x: x[0])
+        self._held = [x for x in self._held if x[0] > now + 1e-9]
+        return keep + [m for _t, _n, m in due]
+
+    def sensor_stop(self, i: int, s: dict[str, Any], frames: Frames, _: Frames, now: float) -> Frames:
+        n = len(frames)
+        frames = [m for m in frames if m.arbitration_id != self.speed_id]
+        self.injected["sensor_stop"] += n - len(frames)
+        return frames
+
+    def corrupt(self, i: int, s: dict[str, Any], frames: Frames, _: Frames, now: float) -> Frames:
+        for m in frames:
+            if m.arbitration_id in self.tcu_inputs and self.rng.random() < float(s.get("pct", 0.0)) / 100:
+                data = bytearray(m.data)
+                bit = self.rng.randrange(len(data) * 8)
+                data[bit // 8] ^= 1 << (bit % 8)
+                m.data = data
+                self.injected["corrupt"] += 1
+        return frames
+
+    def bad_after(self, i: int, s: dict[str, Any], frames: Frames, _: Frames, now: float) -> Frames:
+        fid = self.contract.spec(str(s.get("message", "TESTER_REQUEST"))).frame_id
+        bad = []
+        for m in frames:
+            if m.arbitration_id == fid:
+                data = bytearray(m.data)
+                data[0] ^= 0x5A
+                bad.append(
+                    can.Message(arbitration_id=fid, data=data, is_extended_id=False, is_fd=m.is_fd, dlc=len(data))
+                )
+                self.injected["bad_after"] += 1
+        return [*frames, *bad]
+
+
+class SenderFaults:
+    """A faulty speed sender: its frames keep a valid CRC but carry wrong content -- ``stale`` (values
+    frozen), ``dropout`` (a speed reads 0), ``glitch`` (double pump speed every ``every`` s) -- or a counter
+    that stopped when the fault began (``frozen_counter``)."""
+
+    def __init__(self, contract: Contract, injected: Counter[str]) -> None:
+        self.injected = injected
+        self.speed_id = contract.spec("SPEED_SENSORS").frame_id
+        self._spec = contract.spec("SPEED_SENSORS")
+        self._tx = Transmitter(contract, ["SPEED_SENSORS"])
+        self._next: dict[int, float] = {}
+        self._frozen: dict[str, float] | None = None
+        self._frozen_counter: int | None = None
+        self.handlers: dict[str, Handler] = dict.fromkeys(("stale", "dropout", "glitch", "frozen_counter"), self.apply)
+
+    def apply(self, i: int, s: dict[str, Any], frames: Frames, _: Frames, now: float) -> Frames:
+        kind = s["kind"]
+        return [self._rewrite(kind, s, i, m, now) if m.arbitration_id == self.speed_id else m for m in frames]
+
+    def _rewrite(self, kind: str, s: dict[str, Any], i: int, m: can.Message, now: float) -> can.Message:
+        values = self._spec.decode(m.data)
+        counter = int(values["SPD_Counter"])
+        if kind == "frozen_counter":
+            counter = self._frozen_counter = counter if self._frozen_counter is None else self._frozen_counter
+        elif kind == "stale":
+            if self._frozen is None:
+                self._frozen = {"PumpSpeed": values["PumpSpeed"], "TurbineSpeed": values["TurbineSpeed"]}
+            values.update(self._frozen)
+        elif kind == "dropout":
+            values[str(s.get("signal", "TurbineSpeed"))] = 0.0
+        else:  # glitch: one frame reads double speed every `every` s (a tooth-count error)
+            if now < self._next.get(i, 0.0):
+                return m
+            self._next[i] = now + float(s.get("every", 0.5))
+            values["PumpSpeed"] = min(values["PumpSpeed"] * 2.0, 8000.0)
+        self.injected[kind] += 1
+        self._tx._counters["SPEED_SENSORS"] = (counter - 1) % 15  # the sender's sequence (or frozen)
+        return self._tx.frame("SPEED_SENSORS", values, m.timestamp)
+
+
+class ForeignFrames:
+    """Frames another node forges or replays: ``replay`` (an old speed frame re-sent), ``forge_sensor``,
+    ``forge_ramp``, ``flood_inputs`` and ``forge_command``.  ``history`` holds the speed frames seen,
+    ``(time, frame)``."""
+
+    def __init__(
+        self,
+        contract: Contract,
+        rng: random.Random,
+        injected: Counter[str],
+        history: deque[tuple[float, can.Message]],
+    ) -> None:
+        self.contract = contract
+        self.rng = rng
+        self.injected = injected
+        self.history = history
+        self.speed_id = contract.spec("SPEED_SENSORS").frame_id
+        self.tcu_inputs = contract.rx_ids("TCU")
+        self._next: dict[int, float] = {}
+        self._last_input: dict[int, can.Message] = {}
+        self._forger = Transmitter(contract, ["SPEED_SENSORS"])
+        self._forger._counters["SPEED_SENSORS"] = rng.randrange(15)
+        self.handlers: dict[str, Handler] = {
+            "replay": self.replay,
+            "forge_sensor": self.forge_sensor,
+            "forge_ramp": self.forge_ramp,
+            "flood_inputs": self.flood_inputs,
+            "forge_command": self.forge_command,
+        }
+
+    def replay(self, i: int, s: dict[str, Any], frames: Frames, out: Frames, now: float) -> Frames:
+        if now >= self._next.get(i, 0.0):
+            self._next[i] = now + float(s.get("every", 0.05))
+            age = float(s.get("age", 0.2))
+            old = next((m for t, m in self.history if t >= now - age), None)
+            if old is not None and now - age >= self.history[0][0]:
+                out.append(
+                    can.Message(
+                        arbitration_id=old.arbitration_id, data=bytes(old.data), is_extended_id=False, timestamp=now
                     )
-                    self.injected["replay"] += 1
-            elif kind == "forge_sensor" and now >= self._next.get(i, 0.0):
-                # a foreign node with its own alive counter and a correct CRC (E2E is not authentication)
-                # claims a large slip, to make the TCU apply the clutch
-                self._next[i] = now + float(s.get("every", 0.01))
-                values = {
-                    "PumpSpeed": float(s.get("pump_rpm", 3000.0)),
-                    "TurbineSpeed": float(s.get("turbine_rpm", 500.0)),
-                }
-                values.update(PumpSpeedValid=1.0, TurbineSpeedValid=1.0)
-                out.append(self._forger.frame("SPEED_SENSORS", values, now))
-                self.injected["forge_sensor"] += 1
-            elif kind == "forge_ramp":
-                # arrives first with the genuine counter, so the genuine frame is then REPEATED
-                ramp = max(float(s.get("ramp", 0.5)), 1e-3)
-                drop = float(s.get("rpm", 100.0)) * min(1.0, (now - float(s.get("start", 0.0))) / ramp)
-                for m in frames:
-                    if m.arbitration_id == self.speed_id:
-                        out.append(self._forged_copy(m, {"TurbineSpeed": -drop}))
-                        self.injected["forge_ramp"] += 1
-            elif kind == "flood_inputs":
-                latest = {m.arbitration_id: m for m in frames if m.arbitration_id in self.tcu_inputs}
-                latest.update((fid, m) for fid, m in self._last_input.items() if fid not in latest)
-                self._last_input.update(latest)
-                for _ in range(int(s.get("per_ms", 5))):
-                    for m in latest.values():
-                        out.append(self._forged_copy(m, {}, counter=self.rng.randrange(15)))
-                        self.injected["flood_inputs"] += 1
-            elif kind == "bad_after":
-                fid = self.contract.spec(str(s.get("message", "TESTER_REQUEST"))).frame_id
-                bad = []
-                for m in frames:
-                    if m.arbitration_id == fid:
-                        data = bytearray(m.data)
-                        data[0] ^= 0x5A
-                        bad.append(
-                            can.Message(
-                                arbitration_id=fid, data=data, is_extended_id=False, is_fd=m.is_fd, dlc=len(data)
-                            )
-                        )
-                        self.injected["bad_after"] += 1
-                frames = [*frames, *bad]
-            elif kind == "forge_command" and now >= self._next.get(i, 0.0):
-                self._next[i] = now + float(s.get("every", 0.01))
-                spec = self.contract.spec("TCC_COMMAND")
-                raw = spec.encode({"CMD_CRC": 0, "CMD_Counter": 3, "TccMode": 3, "ClutchPressureCmd": 1500.0})
-                out.append(can.Message(arbitration_id=spec.frame_id, data=raw, is_extended_id=False))
-                self.injected["forge_command"] += 1
-            elif kind in ("flood_zero", "flood_random"):
-                period = 0.3e-3 if kind == "flood_zero" else 0.5e-3
-                acc = self._flood_acc.get(i, 0.0) + 1e-3
-                while acc >= period:
-                    acc -= period
-                    if kind == "flood_zero":
-                        out.append(can.Message(arbitration_id=0x000, data=bytes(8), is_extended_id=False))
-                    else:
-                        fid = self.rng.randrange(0x800)
-                        while fid in self.known:
-                            fid = self.rng.randrange(0x800)
-                        n = self.rng.randrange(9)
-                        out.append(
-                            can.Message(
-                                arbitration_id=fid,
-                                data=bytes(self.rng.randrange(256) for _ in range(n)),
-                                is_extended_id=False,
-                            )
-                        )
-                    self.injected[kind] += 1
-                self._flood_acc[i] = acc
-            elif kind == "error_frames" and (i not in self._done or (s.get("every") and now >= self._next.get(i, 0))):
-                # python-can exposes bus state only through error frames (its bus state reads ACTIVE on
-                # socketcan and virtual), so a bus-off indication is an error frame of class CAN_ERR_BUSOFF
-                self._done.add(i)
-                self._next[i] = now + float(s.get("every", 0.0) or 1e9)
-                for _ in range(int(s.get("count", 20))):
-                    out.append(
-                        can.Message(
-                            is_error_frame=True,
-                            arbitration_id=int(s.get("class", 0)),
-                            dlc=8,
-                            data=bytes(8),
-                            is_extended_id=False,
-                        )
-                    )
-                self.injected["error_frames"] += int(s.get("count", 20))
-        return out + frames
+                )
+                self.injected["replay"] += 1
+        return frames
+
+    def forge_sensor(self, i: int, s: dict[str, Any], frames: Frames, out: Frames, now: float) -> Frames:
+        """A foreign node with its own alive counter and a correct CRC (E2E is not authentication) claims a
+        large slip, to make the TCU apply the clutch."""
+        if now >= self._next.get(i, 0.0):
+            self._next[i] = now + float(s.get("every", 0.01))
+            values = {
+                "PumpSpeed": float(s.get("pump_rpm", 3000.0)),
+                "TurbineSpeed": float(s.get("turbine_rpm", 500.0)),
+            }
+            values.update(PumpSpeedValid=1.0, TurbineSpeedValid=1.0)
+            out.append(self._forger.frame("SPEED_SENSORS", values, now))
+            self.injected["forge_sensor"] += 1
+        return frames
+
+    def forge_ramp(self, i: int, s: dict[str, Any], frames: Frames, out: Frames, now: float) -> Frames:
+        """Arrives first with the genuine counter, so the genuine frame is then REPEATED."""
+        ramp = max(float(s.get("ramp", 0.5)), 1e-3)
+        drop = float(s.get("rpm", 100.0)) * min(1.0, (now - float(s.get("start", 0.0))) / ramp)
+        for m in frames:
+            if m.arbitration_id == self.speed_id:
+                out.append(self._forged_copy(m, {"TurbineSpeed": -drop}))
+                self.injected["forge_ramp"] += 1
+        return frames
+
+    def flood_inputs(self, i: int, s: dict[str, Any], frames: Frames, out: Frames, now: float) -> Frames:
+        latest = {m.arbitration_id: m for m in frames if m.arbitration_id in self.tcu_inputs}
+        latest.update((fid, m) for fid, m in self._last_input.items() if fid not in latest)
+        self._last_input.update(latest)
+        for _ in range(int(s.get("per_ms", 5))):
+            for m in latest.values():
+                out.append(self._forged_copy(m, {}, counter=self.rng.randrange(15)))
+                self.injected["flood_inputs"] += 1
+        return frames
+
+    def forge_command(self, i: int, s: dict[str, Any], frames: Frames, out: Frames, now: float) -> Frames:
+        if now >= self._next.get(i, 0.0):
+            self._next[i] = now + float(s.get("every", 0.01))
+            spec = self.contract.spec("TCC_COMMAND")
+            raw = spec.encode({"CMD_CRC": 0, "CMD_Counter": 3, "TccMode": 3, "ClutchPressureCmd": 1500.0})
+            out.append(can.Message(arbitration_id=spec.frame_id, data=raw, is_extended_id=False))
+            self.injected["forge_command"] += 1
+        return frames
 
     def _forged_copy(self, m: can.Message, offsets: dict[str, float], counter: int | None = None) -> can.Message:
         """A copy of ``m`` with signal offsets (physical units), its own or the given counter and a correct
@@ -465,27 +496,107 @@ class Injector:
             timestamp=m.timestamp,
         )
 
-    def _rewrite(self, kind: str, s: dict[str, Any], i: int, m: can.Message, now: float) -> can.Message:
-        """Re-encode a speed frame with a valid CRC but wrong content (or, ``frozen_counter``, a counter
-        that stopped at its value when the fault began)."""
-        values = self._speed_spec.decode(m.data)
-        counter = int(values["SPD_Counter"])
-        if kind == "frozen_counter":
-            counter = self._frozen_counter = counter if self._frozen_counter is None else self._frozen_counter
-        elif kind == "stale":
-            if self._frozen is None:
-                self._frozen = {"PumpSpeed": values["PumpSpeed"], "TurbineSpeed": values["TurbineSpeed"]}
-            values.update(self._frozen)
-        elif kind == "dropout":
-            values[str(s.get("signal", "TurbineSpeed"))] = 0.0
-        else:  # glitch: one frame reads double speed every `every` s (a tooth-count error)
-            if now < self._next.get(i, 0.0):
-                return m
-            self._next[i] = now + float(s.get("every", 0.5))
-            values["PumpSpeed"] = min(values["PumpSpeed"] * 2.0, 8000.0)
-        self.injected[kind] += 1
-        self._speed_tx._counters["SPEED_SENSORS"] = (counter - 1) % 15  # the sender's sequence (or frozen)
-        return self._speed_tx.frame("SPEED_SENSORS", values, m.timestamp)
+
+class BusNoise:
+    """Load and trouble on the bus from another node: ``flood_zero`` (ID 0x000, every 0.3 ms),
+    ``flood_random`` (random IDs outside the DBC, random data, every 0.5 ms) and ``error_frames``."""
+
+    def __init__(self, contract: Contract, rng: random.Random, injected: Counter[str]) -> None:
+        self.rng = rng
+        self.injected = injected
+        self.known = set(contract.by_id)
+        self._next: dict[int, float] = {}
+        self._flood_acc: dict[int, float] = {}
+        self._done: set[int] = set()
+        self.handlers: dict[str, Handler] = {
+            "flood_zero": self.flood,
+            "flood_random": self.flood,
+            "error_frames": self.error_frames,
+        }
+
+    def flood(self, i: int, s: dict[str, Any], frames: Frames, out: Frames, now: float) -> Frames:
+        kind = s["kind"]
+        period = 0.3e-3 if kind == "flood_zero" else 0.5e-3
+        acc = self._flood_acc.get(i, 0.0) + 1e-3
+        while acc >= period:
+            acc -= period
+            if kind == "flood_zero":
+                out.append(can.Message(arbitration_id=0x000, data=bytes(8), is_extended_id=False))
+            else:
+                fid = self.rng.randrange(0x800)
+                while fid in self.known:
+                    fid = self.rng.randrange(0x800)
+                n = self.rng.randrange(9)
+                out.append(
+                    can.Message(
+                        arbitration_id=fid,
+                        data=bytes(self.rng.randrange(256) for _ in range(n)),
+                        is_extended_id=False,
+                    )
+                )
+            self.injected[kind] += 1
+        self._flood_acc[i] = acc
+        return frames
+
+    def error_frames(self, i: int, s: dict[str, Any], frames: Frames, out: Frames, now: float) -> Frames:
+        """python-can exposes bus state only through error frames (its bus state reads ACTIVE on socketcan
+        and virtual), so a bus-off indication is an error frame of class CAN_ERR_BUSOFF."""
+        if i not in self._done or (s.get("every") and now >= self._next.get(i, 0)):
+            self._done.add(i)
+            self._next[i] = now + float(s.get("every", 0.0) or 1e9)
+            for _ in range(int(s.get("count", 20))):
+                out.append(
+                    can.Message(
+                        is_error_frame=True,
+                        arbitration_id=int(s.get("class", 0)),
+                        dlc=8,
+                        data=bytes(8),
+                        is_extended_id=False,
+                    )
+                )
+            self.injected["error_frames"] += int(s.get("count", 20))
+        return frames
+
+
+@dataclass
+class Injector:
+    """The frame faults of ``specs`` on the emulator's frames, in spec order (:meth:`emulator`), each kind
+    handled by :class:`LinkFaults`, :class:`SenderFaults`, :class:`ForeignFrames` or :class:`BusNoise`, all
+    drawing from one generator seeded by ``seed``; ``injected`` counts what was injected by kind."""
+
+    contract: Contract
+    specs: tuple[dict[str, Any], ...]
+    seed: int
+    injected: Counter[str] = field(default_factory=Counter)
+
+    def __post_init__(self) -> None:
+        for s in self.specs:
+            if s.get("kind") not in FRAME_KINDS:
+                raise ConfigError(f"unknown frame fault kind {s.get('kind')!r}")
+        self.rng = random.Random(self.seed * 7919 + 17)
+        self.speed_id = self.contract.spec("SPEED_SENSORS").frame_id
+        self.history: deque[tuple[float, can.Message]] = deque(maxlen=2000)
+        self.link = LinkFaults(self.contract, self.rng, self.injected)
+        self.sender = SenderFaults(self.contract, self.injected)
+        self.foreign = ForeignFrames(self.contract, self.rng, self.injected, self.history)
+        self.noise = BusNoise(self.contract, self.rng, self.injected)
+        self._handlers = {
+            **self.link.handlers,
+            **self.sender.handlers,
+            **self.foreign.handlers,
+            **self.noise.handlers,
+        }
+
+    def emulator(self, frames: list[can.Message], now: float) -> list[can.Message]:
+        """The frames to send at ``now`` (s) in place of the emulator's ``frames``: added frames first."""
+        out: list[can.Message] = []
+        for m in frames:
+            if m.arbitration_id == self.speed_id:
+                self.history.append((now, m))
+        for i, s in enumerate(self.specs):
+            if float(s.get("start", 0.0)) <= now < float(s.get("end", float("inf"))):
+                frames = self._handlers[s["kind"]](i, s, frames, out, now)
+        return out + frames
 
 
 def fault_set(name: str) -> FaultSet:

@@ -30,7 +30,7 @@ import numpy as np
 from tcu.codec import COUNTER_MODULO, Contract, MessageSpec, e2e_p01_crc
 
 FAILSAFE_BUDGET_S = 0.080
-"""Fault to zero clutch pressure: the detection-plus-reaction budget (docs/contract.md, tcu/service.py)."""
+"""Fault to zero clutch pressure: the detection-plus-reaction budget (docs/contract.md, tcu/modes.py)."""
 LOCKUP_RPM = 5.0
 """True slip below this in SLIP is a lock-up (as :mod:`tcc_tools.metrics`)."""
 SETTLE_S = 1.0

@@ -9,7 +9,7 @@ The constant engine and load torques the thesis folds into E (2.27d, h) balance 
 The plant is discretised exactly (zero-order hold) at 1 ms; the metric set is the services' one.
 
 ``variant`` selects the controller designs (:mod:`tcu.controllers.thesis`: ``tuned`` -- the default, the
-study's designs so far -- or ``printed``), ``reading`` the meaning of the disturbance level
+study's designs -- or ``printed``), ``reading`` the meaning of the disturbance level
 (:mod:`plant_emulator.disturbance`, default ``accel``) and ``cancel=False`` the no-cancellation baseline.
 """
 

@@ -2,7 +2,7 @@
 
 Why our own: can-isotp's :class:`isotp.TransportLayerLogic` has the right shape (injected rx/tx
 functions, tested by feeding frames), but its timers (:class:`isotp.tools.Timer`) read
-``time.perf_counter_ns`` themselves (checked: can-isotp 2.0.7), so its STmin, N_Bs and N_Cr cannot run
+``time.perf_counter_ns`` themselves (can-isotp 2.0.7), so its STmin, N_Bs and N_Cr cannot run
 on the lockstep scheduler's simulated time.  This module implements what a UDS server needs, with the
 same division of labour: :meth:`IsoTpLink.on_frame` takes a received frame's data, :meth:`IsoTpLink.send`
 queues a message, :meth:`IsoTpLink.poll` returns the frames due at ``now`` and applies the timeouts.

@@ -1,6 +1,6 @@
 """Residual-based plausibility: speeds the TCU's nominal model cannot explain.
 
-E2E and the rule checks of :mod:`tcu.service` see corrupted, lost, frozen and physically impossible
+E2E and the rule checks of :mod:`tcu.rx_checks` see corrupted, lost, frozen and physically impossible
 values; a forger who keeps counter and CRC right and moves a speed smoothly passes all of them.  This
 module runs a Luenberger observer of the nominal linear model (:func:`tcu.linear_model.physical_form`: pump,
 turbine and stator speed; the engine torque a known input; the clutch torque the TCU commands, through the
@@ -47,6 +47,9 @@ from tcu.linear_model import discretize, physical_form
 from tcu.params import NominalModel
 from tcu.units import RAD_S_PER_RPM
 
+CALIBRATION_LAG = 3.0
+"""s, the lag with which the residual observer follows the TCU's learned clutch calibration."""
+
 GAP_TICKS = 1.5
 """Samples further apart than this many ticks are a gap the observer does not bridge."""
 
@@ -55,15 +58,13 @@ GAP_TICKS = 1.5
 class ResidualConfig:
     """Observer poles, residual filter and alarm bounds.
 
-    The bounds are a calibration: the largest residual over the fault-free set (every disturbance of the
-    physical-disturbance study on the nominal, 30 %-mismatched, clutch -30 % / +30 % and K-factor plants,
-    all four controllers on the nominal plant, seeds 0-1, and the thesis, cruise and tipout scenarios;
-    ``python tests/test_residual.py``) was 38.8 RPM on the pump (clutch -30 % with a grade) and 11.7 RPM on
-    the turbine (tip-out, ddobc), and each bound is 1.5 x that, rounded up.  The margin's reason: the
+    The bounds are a calibration: 1.5 x the largest residual over the fault-free set (every disturbance
+    of the physical-disturbance study on the nominal, 30 %-mismatched, clutch -30 % / +30 % and K-factor
+    plants, all four controllers on the nominal plant, seeds 0-1, and the thesis, cruise and tipout
+    scenarios; ``python tests/test_residual.py``, BENCHMARKS.md "Residual calibration"), rounded up.  The
     residual is linear in the unmodelled torque, so 1.5 x admits a plant or disturbance 50 % beyond the
-    worst the study contains (a clutch 45 % weak on a grade, a tip-out half again as large) before a false
-    alarm -- which latches the TCU in FAIL_SAFE for the drive cycle, so it must be rarer than the study's
-    two seeds can show.  A larger margin delays the forge-ramp detection by ~15 ms per 5 RPM of pump bound.
+    worst the study contains before a false alarm -- which latches FAIL_SAFE for the drive cycle.  A
+    larger margin delays the forge-ramp detection by ~15 ms per 5 RPM of pump bound.
 
     Attributes
     ----------
@@ -72,14 +73,14 @@ class ResidualConfig:
         of an unmodelled load or a 30 % parameter mismatch is absorbed within a few hundred ms.
     filter_pole : the innovation's low-pass, rad/s (below the 40-50 Hz firing ripple).
     pump_bound_rpm, turbine_bound_rpm : alarm when the low-passed innovation of that speed exceeds this, RPM
-        (60 = 1.5 x 38.8 rounded up; 18 = 1.5 x 11.7 rounded up).
+        (60 = 1.5 x 38.7 rounded up; 20 = 1.5 x 13.3 rounded up).
     settle : the residual is judged only after the observer has run this long (s) since its last reset.
     """
 
     observer_poles: tuple[float, float, float] = (-20.0, -25.0, -60.0)
     filter_pole: float = 2 * math.pi * 3.0
     pump_bound_rpm: float = 60.0
-    turbine_bound_rpm: float = 18.0
+    turbine_bound_rpm: float = 20.0
     settle: float = 0.3
 
     def __post_init__(self) -> None:
@@ -126,6 +127,7 @@ class ResidualMonitor:
         self.lag = nominal.actuator.time_constant + nominal.actuator.delay
         self._lag_a = min(1.0, tick / self.lag)
         self._filter_a = min(1.0, config.filter_pole * tick)
+        self._cal_a = min(1.0, tick / CALIBRATION_LAG)
         self._bounds = (config.pump_bound_rpm * RAD_S_PER_RPM, config.turbine_bound_rpm * RAD_S_PER_RPM)
         self.peak_rpm = [0.0, 0.0]
         """Largest judged |residual| of pump and turbine speed since construction, RPM (calibration; not
@@ -141,6 +143,22 @@ class ResidualMonitor:
         self.judged = False
         """Whether the last sample was judged (the observer had settled)."""
         self.last_time = math.nan
+
+    def follow_calibration(self, torque_per_pa: float, kiss_pa: float) -> None:
+        """Move the clutch line the observer uses (N·m/Pa, Pa) towards the TCU's learned calibration, one
+        tick of a first-order lag of ``CALIBRATION_LAG``.
+
+        The observer's clutch torque is then the clutch as the TCU has learned it, not the nominal one (a
+        30 %-mismatched clutch and kiss point otherwise take up the bound on a grade), while the lag keeps
+        what the adaptation learns during a forgery (its consequence lasts well under a second) out of it."""
+        a = self._cal_a
+        self.torque_per_pa += (torque_per_pa - self.torque_per_pa) * a
+        self.kiss += (kiss_pa - self.kiss) * a
+
+    def quiet(self, fraction: float = 0.5) -> bool:
+        """Whether both low-passed residuals are within ``fraction`` of their bounds: the clutch adaptation
+        learns only then, so what a forgery makes the speeds do is not learned into the calibration."""
+        return abs(self.r[0]) <= fraction * self._bounds[0] and abs(self.r[1]) <= fraction * self._bounds[1]
 
     def residual_rpm(self) -> tuple[float, float]:
         """The low-passed innovation of pump and turbine speed now, RPM (signed)."""

@@ -1,73 +1,41 @@
-"""The TCU core: receive path, plausibility, state machine and transmit schedule around one slip
-controller.  Pure object -- frames and timestamps come in, frames go out; the scheduler owns the clock
-and the bus.
+"""The TCU core: one slip controller between the receive path and the transmit schedule.  Pure object --
+frames and timestamps come in, frames go out; the scheduler owns the clock and the bus.
 
-State machine::
+:class:`TcuCore` wires the pieces, each one idea, once per tick in this order:
 
-    OPEN --(tester enables, inputs valid for recovery_time)--> ENGAGING --(slip < target + margin)--> SLIP
-    SLIP/ENGAGING --(tester disables)--> OPEN (pressure ramps to 0)
-    ENGAGING/SLIP --(sensor invalid | implausible | bus error | controller fault)--> FAIL_SAFE (ramp to 0)
-    FAIL_SAFE --(inputs valid and plausible for recovery_time)--> OPEN --> (re-engage by ramp)
-
-In OPEN the clutch is already released, so a fault there only blocks engagement (start-up, before the
-first valid sensor frames, is not a fail-safe entry).
-
-No state change makes a pressure step: OPEN and FAIL_SAFE ramp down, ENGAGING ramps up from the
-present pressure, and SLIP starts its controller bumplessly from the pressure in force.
-
-Plausibility rules (documented; constants in :class:`TcuConfig`):
-* turbine faster than pump by more than ``max_reverse_slip_rpm`` *in drive*: while the engine-torque
-  signal has reported at least ``drive_torque_min`` without a break for ``reverse_slip_settle``.  In
-  coast (tip-out, overrun, engine at idle) the turbine drives the pump and a reverse slip of hundreds of
-  RPM is physics, not a sensor fault (measured: -400 RPM with the engine at idle, thesis scenario on a
-  30 %-mismatched plant, where an unconditional rule sent a healthy TCU to FAIL_SAFE).  In drive the
-  engine torque and the fluid torque both pull the pump up to the turbine: with the nominal engine +
-  pump inertia (0.19 kg m^2) 40 N·m closes ~1000 RPM of reverse slip in 0.5 s, so a tip-in from coast
-  has passed by the time the rule applies;
-* a speed step larger than ``max_accel`` x the time since the last accepted sample (at least one tick):
-  a tooth-count glitch or a missing tooth.  The sample is replaced by the previous one and counted;
-  ``implausible_after`` in a row latch the fault;
-* a speed of 0 while the other shaft turns faster than ``dropout_rpm`` (sensor dropout);
-* a frozen speed value inside fresh frames (valid counter and CRC, which E2E cannot see): unchanged to
-  the bit for at least ``stale_after`` above ``stale_min_rpm`` *while the nominal model, driven by the
-  changes of the TCU's own clutch command and of the reported engine torque since the value last changed,
-  says that shaft moved* ``stale_moved_rpm`` or more (:class:`tcu.plausibility.FreezeMonitor`).  A flat
-  value alone is no fault: an ideal, noise-free sender on a steady shaft repeats its value for seconds.
-  A frozen *sender* repeats its alive counter: those frames are REPEATED, rejected, and the speed message
-  times out (SENSOR_INVALID).  ``stale_after`` covers a capture unit holding its last tooth period between
-  edges (a wheel with N teeth gives a new period every 60/(N n) s: 12 teeth at 300 RPM, 17 ms).  A value
-  that freezes while nothing changes is harmless until something does: then the model says so.
+* :mod:`tcu.rx_checks` -- the received signals read out and judged: the plausibility rules on the speeds,
+  bus errors, the input fault flags;
+* :mod:`tcu.modes` -- the mode state machine OPEN -> ENGAGING -> SLIP -> FAIL_SAFE (pure, time passed in),
+  which turns the fault flags and the tester's request into this tick's action;
+* :mod:`tcu.handover` -- the action on the controller and its output stage: the pressure ramps, the
+  hand-over from ENGAGING to SLIP, the controller step;
+* :mod:`tcu.frames` -- TCC_COMMAND, TCU_STATUS, TCU_DIAG and TCU_DIAG2 on their DBC cycles.
 """
 
 from __future__ import annotations
 
-import enum
 import math
-from collections import deque
 from dataclasses import dataclass, field
 
 import can
 
-from tcu.codec import Classification, Contract, Receiver, Transmitter, ValidityPolicy
+from tcu.codec import Classification, Contract, Receiver, ValidityPolicy
 from tcu.controllers.adaptation import Calibration
-from tcu.controllers.estimators import FirstOrderFilter
 from tcu.controllers.slip import CONTROLLERS, ControllerConfig, SlipController, make_slip_controller
 from tcu.errors import ConfigError
 from tcu.faults import FAILSAFE_CAUSES, Fault
+from tcu.frames import TcuFrames
+from tcu.handover import Handover
+from tcu.modes import ENGAGE, RELEASE, SLIP, START, TRIP, ModeMachine, TccState
 from tcu.params import NominalModel
-from tcu.plausibility import FreezeMonitor, ResidualConfig, ResidualMonitor
+from tcu.plausibility import ResidualConfig
+from tcu.rx_checks import Inputs
 from tcu.secoc import KeyRing
-from tcu.units import PA_PER_KPA, RAD_S_PER_RPM, RPM_PER_RAD_S
+from tcu.units import RAD_S_PER_RPM, RPM_PER_RAD_S
 
+__all__ = ["TccState", "TcuConfig", "TcuCore", "TcuCounters"]
 
-class TccState(enum.IntEnum):
-    """Values of ``TCU_STATUS.TccState`` and ``TCC_COMMAND.TccMode`` (the DBC's VAL_ table)."""
-
-    OPEN = 0
-    ENGAGING = 1
-    SLIP = 2
-    LOCKED = 3
-    FAIL_SAFE = 4
+_FOREIGN_TX, _ERROR_FRAME = Classification.FOREIGN_TX, Classification.ERROR_FRAME
 
 
 @dataclass(frozen=True)
@@ -94,14 +62,13 @@ class TcuConfig:
     entry_target_rate: float = 400.0 * RAD_S_PER_RPM
     """On entering SLIP the controller's target starts at the measured slip and moves to the tester's at
     this rate, rad/s^2 (400 RPM/s): a reference ramp instead of a step of up to ``entry_margin``, which
-    drove every controller's proportional action into a pressure jump and the slip through its target
-    (measured before: 20-50 RPM below the target, i.e. down to lock-up, in the 0.5 s after entry)."""
+    drives a controller's proportional action into a pressure jump and the slip through its target."""
     entry_pressure_max: float = 4e5
     """ENGAGING also hands over at this pressure, Pa, whatever the slip."""
     recovery_time: float = 0.1
     """Valid, plausible input needed before leaving FAIL_SAFE, s."""
     max_reverse_slip_rpm: float = 200.0
-    """Turbine faster than pump by more than this (RPM) is implausible in drive (see the module doc)."""
+    """Turbine faster than pump by more than this (RPM) is implausible in drive (:mod:`tcu.rx_checks`)."""
     drive_torque_min: float = 40.0
     """Engine torque (N·m) at and above which the engine drives the pump."""
     reverse_slip_settle: float = 0.5
@@ -129,8 +96,8 @@ class TcuConfig:
     secoc_keys: KeyRing | None = field(default=None, repr=False)
     """SecOC keys (``--secoc-keys FILE``): authenticate the messages the DBC marks; None: E2E only."""
     residual: ResidualConfig | None = field(default_factory=ResidualConfig)
-    """Residual-based plausibility (:mod:`tcu.plausibility`), judged in SLIP; on by default with the bounds
-    calibrated on the fault-free study (0 alarms there, BENCHMARKS.md, "Reliability and security"); None: off."""
+    """Residual-based plausibility (:mod:`tcu.plausibility`), judged in SLIP; on by default, its bounds
+    calibrated on the fault-free study (BENCHMARKS.md, "Reliability and security"); None: off."""
 
     def __post_init__(self) -> None:
         if self.controller not in CONTROLLERS:  # a registered or MODULE:CLASS plug-in, or a one-line error
@@ -186,402 +153,157 @@ class TcuCounters:
     residual_alarms: int = 0
     """Samples whose model residual exceeded its bound (a subset of ``implausible_samples``)."""
 
+    def count_failsafe(self, causes: Fault) -> None:
+        """One fail-safe entry, by the fault flag(s) that caused it."""
+        self.failsafe_entries += 1
+        key = "|".join(f.name or "" for f in Fault if f and f in causes)
+        self.failsafe_causes[key] = self.failsafe_causes.get(key, 0) + 1
+
 
 class TcuCore:
     """One TCU.  ``on_frame(msg, now)`` for every received frame, ``tick(now)`` once per control period;
     ``tick`` returns the frames to send.  Never raises on received data."""
 
+    ENTRY_FILTER_POLE = Handover.FILTER_POLE
+    DIAG2_ROLLING = TcuFrames.DIAG2_ROLLING
+
     def __init__(self, config: TcuConfig, contract: Contract) -> None:
         self.config = config
         self.contract = contract
         self.rx = Receiver(contract, "TCU", config.policy, config.secoc_keys)
-        self._has_diag2 = "TCU_DIAG2" in contract.by_name  # a DBC from before TCU_DIAG2: not sent
-        sent = ("TCC_COMMAND", "TCU_STATUS", "TCU_DIAG") + (("TCU_DIAG2",) if self._has_diag2 else ())
-        self.tx = Transmitter(contract, sent, config.secoc_keys)
-        self.residual = (
-            ResidualMonitor(config.residual, config.nominal, config.tick) if config.residual is not None else None
-        )
-        self.freeze = FreezeMonitor(
-            config.nominal, config.tick, config.stale_after, config.stale_min_rpm, config.stale_moved_rpm
-        )
-        self._actuator_timeout = contract.spec("TCC_COMMAND").timeout
+        self.inputs = Inputs(config, self.rx)
+        self.residual = self.inputs.checks.residual
+        self.freeze = self.inputs.checks.freeze
+        self.modes = ModeMachine(config.recovery_time)
         self.controller: SlipController = make_slip_controller(
             config.controller, config.nominal, config.control, config.calibration
         )
         self.controller.torque_cycle = contract.spec("ENGINE_TORQUE").cycle_time
-        self._speed = self.rx.state("SPEED_SENSORS")
-        self._torque = self.rx.state("ENGINE_TORQUE")
-        self._tester = self.rx.state("TESTER_REQUEST")
-        spec = contract.spec
-        self._status_every = max(1, round(spec("TCU_STATUS").cycle_time / config.tick))
-        self._diag_every = max(1, round(spec("TCU_DIAG").cycle_time / config.tick))
-        self._diag2_every = max(1, round(spec("TCU_DIAG2").cycle_time / config.tick)) if self._has_diag2 else 0
-        self._command_every = max(1, round(spec("TCC_COMMAND").cycle_time / config.tick))
+        self.handover = Handover(config, self.controller)
+        self.out = TcuFrames(contract, config.tick, self.controller, self.rx, config.secoc_keys)
+        self.tx = self.out.tx
+        self._actuator_timeout = contract.spec("TCC_COMMAND").timeout
         self.reset()
 
     def reset(self) -> None:
         self.rx.reset()
         self.tx.reset()
-        self.state = TccState.OPEN
+        self.inputs.reset()
+        self.modes.reset()
+        self.handover.reset()
+        self.controller.stage.reset(0.0)
         self.counters = TcuCounters()
         self.faults = Fault.NONE
         self.pressure = 0.0
         self.last_time: float | None = None
-        self._healthy_since: float | None = None
-        self._drive_since: float | None = None
-        self._last_speeds: tuple[float, float] | None = None
-        self._last_speeds_time = 0.0
-        self._implausible_run = 0
-        self._residual_run = 0
-        self.residual_latched = False
-        """A residual alarm qualified (``implausible_after`` in a row): IMPLAUSIBLE_SENSOR until reset."""
-        self._last_rejected: tuple[float, float] | None = None
-        self.freeze.reset()
-        self._bus_error_until = -math.inf
-        self._send_failures: deque[float] = deque(maxlen=20)
-        self.omega_p = 0.0
-        self.omega_t = 0.0
         self.slip_target = self.config.slip_target or 0.0
-        self.controller.stage.reset(0.0)
-        self.bus_error_hold = 0.05
-        self._slip_filter = FirstOrderFilter(self.ENTRY_FILTER_POLE)
-        self._slip_rate_filter = FirstOrderFilter(self.ENTRY_FILTER_POLE)
-        self._entry_filters_primed = False
-        self._entry_target: float | None = None
-        self._slip_since = math.inf
-        if self.residual is not None:
-            self.residual.reset()
+
+    @property
+    def state(self) -> TccState:
+        """The mode (:class:`tcu.modes.ModeMachine`)."""
+        return self.modes.state
+
+    @state.setter
+    def state(self, value: TccState) -> None:
+        self.modes.state = TccState(value)
+
+    @property
+    def omega_p(self) -> float:
+        """The last accepted pump speed, rad/s."""
+        return self.inputs.omega_p
+
+    @property
+    def omega_t(self) -> float:
+        """The last accepted turbine speed, rad/s."""
+        return self.inputs.omega_t
+
+    @property
+    def residual_latched(self) -> bool:
+        """A residual alarm qualified (``implausible_after`` in a row): IMPLAUSIBLE_SENSOR until reset."""
+        return self.inputs.checks.residual_latched
 
     def set_frame_epoch(self, epoch0: float) -> None:
         """Frames carry epoch time ``epoch0 + now``: judge each frame's age from it (STALE after a stall)."""
         self.rx.time_base = epoch0
 
-    # -- receive ---------------------------------------------------------------------------------------
     def on_frame(self, msg: can.Message, now: float) -> Classification:
         c = self.rx.receive(msg, now)
-        if c == Classification.FOREIGN_TX:
+        if c == _FOREIGN_TX:
             self.counters.foreign_commands += 1
             self.faults |= Fault.FOREIGN_COMMAND
-        elif c == Classification.ERROR_FRAME:
-            self._bus_error_until = now + self.bus_error_hold
+        elif c == _ERROR_FRAME:
+            self.inputs.bus.error_frame(now)
         return c
 
     def report_bus_error(self, now: float) -> None:
-        """The scheduler reports a failed send or receive.  One failure is counted, not acted on: SocketCAN
-        returns ENOBUFS at once when its transmit queue is momentarily full (python-can #2004).  Twenty
-        failures within 100 ms are bus trouble (bus-off itself is only visible through error frames)."""
+        """The scheduler reports a failed send or receive (:class:`tcu.rx_checks.BusErrors`)."""
         self.counters.tx_failures += 1
-        fails = self._send_failures
-        fails.append(now)
-        if len(fails) == fails.maxlen and now - fails[0] <= 0.1:
-            self._bus_error_until = now + self.bus_error_hold
+        self.inputs.bus.send_failed(now)
 
     def report_overruns(self, missed: int) -> None:
         self.counters.overruns += missed
 
-    # -- helpers ---------------------------------------------------------------------------------------
-    def _is_stale(self, pump: float, turbine: float, now: float) -> bool:
-        """Whether a speed value (RPM, as sent) is frozen: it stayed put while the model says its shaft
-        moved (:class:`~tcu.plausibility.FreezeMonitor`)."""
-        frozen_p, frozen_t = self.freeze.update(pump, turbine, self.pressure, self._engine_torque(), now)
-        return frozen_p or frozen_t
-
-    def _in_drive(self, engine_torque: float, now: float) -> bool:
-        """Whether the engine has driven (torque >= ``drive_torque_min``) for ``reverse_slip_settle``."""
-        cfg = self.config
-        if not engine_torque >= cfg.drive_torque_min:  # NaN (invalid signal) is not drive either
-            self._drive_since = None
-            return False
-        if self._drive_since is None:
-            self._drive_since = now
-        return now - self._drive_since >= cfg.reverse_slip_settle - 1e-9
-
-    def _read_speeds(self, now: float, in_drive: bool) -> bool:
-        """Update ``omega_p/omega_t`` from a fresh speed frame; return plausibility of the sample."""
-        st = self._speed
-        if not st.fresh:
-            return self._implausible_run < self.config.implausible_after
-        st.fresh = False
-        v = st.values
-        wp = v["PumpSpeed"] * RAD_S_PER_RPM
-        wt = v["TurbineSpeed"] * RAD_S_PER_RPM
-        cfg = self.config
-        ok = True
-        if v.get("PumpSpeedValid", 1) < 0.5 or v.get("TurbineSpeedValid", 1) < 0.5:
-            ok = False
-        if in_drive and (wt - wp) * RPM_PER_RAD_S > cfg.max_reverse_slip_rpm:
-            ok = False
-        dropout = cfg.dropout_rpm * RAD_S_PER_RPM
-        if (wp <= 0.0 and wt > dropout) or (wt <= 0.0 and wp > dropout):
-            ok = False
-        if self._is_stale(v["PumpSpeed"], v["TurbineSpeed"], now):
-            ok = False
-            self.counters.stale_samples += 1
-        if self._last_speeds is not None:
-            # the step allowed grows with the time since the sample it is compared with: after lost or
-            # late frames the shafts have had that long to accelerate
-            limit = cfg.max_accel * max(now - self._last_speeds_time, cfg.tick)
-            lp, lt = self._last_speeds
-            step_p, step_t = abs(wp - lp) > limit, abs(wt - lt) > limit
-        else:
-            step_p = step_t = False
-        # a capture unit repeats its last period until the next tooth edge (2.4 ms across a 60-2 wheel's
-        # gap at 1200 RPM): the same glitched reading again is no new evidence of a fault
-        rej_p, rej_t = self._last_rejected or (math.nan, math.nan)
-        repeated_glitch = ok and (step_p or step_t) and (not step_p or wp == rej_p) and (not step_t or wt == rej_t)
-        if step_p or step_t:
-            ok = False
-        res = self.residual
-        if res is not None:
-            if self.state != TccState.SLIP:
-                res.reset()
-                self._residual_run = 0
-            elif ok:
-                if res.plausible(wp, wt, self.pressure, self._engine_torque(), now):
-                    self._residual_run = 0
-                else:
-                    ok = False
-                    self.counters.residual_alarms += 1
-                    self._residual_run += 1
-                    if self._residual_run >= cfg.implausible_after:
-                        # speeds the driveline cannot produce: a forger (or a sensor) that keeps going, and
-                        # that the monitor, which judges only in SLIP, could never see healed -- latched
-                        # until restart, so the TCU does not re-engage into the same forged speeds
-                        self.residual_latched = True
-        if ok:
-            self._implausible_run = 0
-            self.omega_p, self.omega_t = wp, wt
-            self._last_speeds, self._last_speeds_time = (wp, wt), now
-            self._last_rejected = None
-        else:
-            if not repeated_glitch:
-                self._implausible_run += 1
-            self._last_rejected = (wp, wt)
-            self.counters.implausible_samples += 1
-            if self._implausible_run >= cfg.implausible_after:
-                # re-anchor so a genuine level change can recover
-                self._last_speeds, self._last_speeds_time = (wp, wt), now
-        return self._implausible_run < cfg.implausible_after
-
-    def _engine_torque(self) -> float:
-        st = self._torque
-        if st.valid and st.values.get("EngineTorqueValid", 0) > 0.5:
-            return float(st.values["EngineTorque"])
-        return math.nan
-
-    def _tester_request(self) -> tuple[bool, float]:
-        cfg = self.config
-        st = self._tester
-        if cfg.always_enabled:
-            return True, cfg.slip_target or 50.0 * RAD_S_PER_RPM
-        if not st.valid:
-            return False, self.slip_target
-        enabled = st.values.get("SlipControlEnable", 0) > 0.5
-        target = cfg.slip_target if cfg.slip_target is not None else st.values["SlipTargetRequest"] * RAD_S_PER_RPM
-        return enabled, target
-
-    ENTRY_FILTER_POLE = 2 * math.pi * 10.0
-    """rad/s: the slip and its rate are low-passed at 10 Hz while engaging, below the 40-50 Hz firing ripple."""
-
-    def _predicted_entry_slip(self, slip: float, dt: float) -> float:
-        """Slip ``entry_lead`` s ahead, from the low-passed slip and its low-passed rate (rad/s)."""
-        lp, rate = self._slip_filter, self._slip_rate_filter
-        p = self.ENTRY_FILTER_POLE
-        if not self._entry_filters_primed:
-            lp.reset(p * slip)
-            rate.reset(0.0)
-            self._entry_filters_primed = True
-        prev = lp.y
-        lp.step(p * slip, dt)
-        rate.step(p * (lp.y - prev) / dt, dt)
-        return lp.y + rate.y * self.config.entry_lead
-
-    def _reference(self, target: float, dt: float) -> float:
-        """The controller's slip target (rad/s): the entry ramp from the slip at hand-over, then the tester's."""
-        ramp = self._entry_target
-        if ramp is None:
-            return target
-        step = self.config.entry_target_rate * dt
-        ramp = max(target, ramp - step) if ramp > target else min(target, ramp + step)
-        self._entry_target = None if ramp == target else ramp
-        return ramp
-
-    def _enter_failsafe(self, causes: Fault) -> None:
-        self.state = TccState.FAIL_SAFE
-        c = self.counters
-        c.failsafe_entries += 1
-        key = "|".join(f.name or "" for f in Fault if f and f in causes)
-        c.failsafe_causes[key] = c.failsafe_causes.get(key, 0) + 1
-
-    # -- tick ------------------------------------------------------------------------------------------
     def tick(self, now: float) -> list[can.Message]:
         """One control period at time ``now`` (s).  Returns frames to send."""
-        cfg = self.config
-        dt = cfg.tick if self.last_time is None else now - self.last_time
-        if dt <= 0:
-            dt = cfg.tick
-        gap = self.last_time is not None and dt > self._actuator_timeout + 1e-9
+        last = self.last_time
+        dt = self.config.tick if last is None or now <= last else now - last
         self.last_time = now
-        self.counters.ticks += 1
+        counters = self.counters
+        counters.ticks += 1
         self.rx.update(now)
-        if gap:
-            # no command reached the actuator for longer than its timeout: it has released the clutch on its
-            # own.  Start again from zero pressure and re-engage by the ramp once the inputs have been
-            # healthy for recovery_time; the controller never sees the gap as one long dt.
-            self.counters.output_gaps += 1
-            self.controller.stage.reset(0.0)
-            if self.state in (TccState.ENGAGING, TccState.SLIP):
-                self.state = TccState.OPEN
-            self._healthy_since = None
-            self.freeze.reset()
-            if self.residual is not None:
-                self.residual.reset()
-        engine_torque = self._engine_torque()
-        plausible = self._read_speeds(now, self._in_drive(engine_torque, now))
-        faults = self.faults & Fault.FOREIGN_COMMAND
-        if not self._speed.valid:
-            faults |= Fault.SENSOR_INVALID
-        if not plausible or self.residual_latched:
-            faults |= Fault.IMPLAUSIBLE_SENSOR
-        if now < self._bus_error_until:
-            faults |= Fault.BUS_ERROR
-        if not math.isfinite(engine_torque):
-            faults |= Fault.ENGINE_TORQUE_INVALID
-        enabled, target = self._tester_request()
-        if not self._tester.valid and not cfg.always_enabled:
-            faults |= Fault.TESTER_TIMEOUT
-        self.counters.flood_windows = self.rx.floods
-        self.slip_target = target
         stage = self.controller.stage
-        slip = self.omega_p - self.omega_t
-        failsafe_cause = bool(faults & FAILSAFE_CAUSES)
-
-        if failsafe_cause:
-            self._healthy_since = None
-        elif self._healthy_since is None:
-            self._healthy_since = now
-        healthy = self._healthy_since is not None and now - self._healthy_since >= cfg.recovery_time - 1e-9
-        if failsafe_cause and self.state not in (TccState.FAIL_SAFE, TccState.OPEN):
-            self._enter_failsafe(faults & FAILSAFE_CAUSES)
-        if self.state == TccState.FAIL_SAFE:
-            out = stage.ramp_to(0.0, cfg.release_rate, dt)
-            if healthy:
-                self.state = TccState.OPEN
-        elif self.state == TccState.OPEN and not (enabled and healthy):
-            out = stage.ramp_to(0.0, cfg.release_rate, dt)
-        elif not enabled:
-            self.state = TccState.OPEN
-            out = stage.ramp_to(0.0, cfg.release_rate, dt)
-        elif self.state == TccState.OPEN:  # enabled and healthy
-            self.state = TccState.ENGAGING
-            self._entry_filters_primed = False
-            out = stage.ramp_to(max(stage.pressure, stage.p_stroke), cfg.release_rate, dt)
-        elif self.state == TccState.ENGAGING:
-            out = stage.ramp_to(cfg.entry_pressure_max, cfg.engage_rate, dt, floor=stage.p_stroke)
-            predicted = self._predicted_entry_slip(slip, dt)
-            if predicted < target + cfg.entry_margin or stage.pressure >= cfg.entry_pressure_max - 1.0:
-                self.state = TccState.SLIP
-                self._slip_since = now
-                self._entry_target = slip
-                self.controller.reset(self.omega_p, self.omega_t, stage.pressure, engine_torque)
-        else:  # SLIP
-            reference = self._reference(target, dt)
-            learn = (
-                now - self._slip_since >= cfg.learn_after
-                and self._entry_target is None
-                and not faults & ~Fault.ENGINE_TORQUE_INVALID
-                and abs(slip - target) * RPM_PER_RAD_S < cfg.learn_band_rpm
-            )
-            rec = self.controller.step(self.omega_p, self.omega_t, reference, engine_torque, dt, learn)
-            faults |= rec.faults
-            if rec.faults & Fault.CONTROLLER_NONFINITE:
-                self._enter_failsafe(Fault.CONTROLLER_NONFINITE)
-            out = None
-        self.pressure = stage.pressure if out is None else out.pressure
+        modes = self.modes
+        inputs = self.inputs
+        if last is not None and dt > self._actuator_timeout + 1e-9:
+            # the actuator released on its own (ModeMachine.output_gap); the controller never sees one long dt
+            counters.output_gaps += 1
+            stage.reset(0.0)
+            modes.output_gap()
+            inputs.checks.restart_models()
+        faults, enabled, target = inputs.read(
+            now, modes.state is SLIP, self.pressure, stage, counters, self.slip_target
+        )
+        faults |= self.faults & Fault.FOREIGN_COMMAND
+        counters.flood_windows = self.rx.floods
+        self.slip_target = target
+        causes = faults & FAILSAFE_CAUSES
+        action = modes.step(now, bool(causes), enabled)
+        drive = self.handover
+        wp, wt, torque = inputs.omega_p, inputs.omega_t, inputs.torque
+        if action is RELEASE:
+            drive.release(dt)
+        elif action is TRIP:
+            counters.count_failsafe(causes)
+            drive.release(dt)
+        elif action is START:
+            drive.start(dt)
+        elif action is ENGAGE:
+            if drive.engage(now, dt, wp, wt, target, torque):
+                modes.hand_over()
+        else:  # CONTROL
+            quiet = self.residual is None or self.residual.quiet()
+            ctrl_faults = drive.control(now, dt, wp, wt, target, torque, faults, quiet)
+            faults |= ctrl_faults
+            if ctrl_faults & Fault.CONTROLLER_NONFINITE and modes.controller_fault():
+                counters.count_failsafe(Fault.CONTROLLER_NONFINITE)
+        self.pressure = stage.pressure  # the command in force, after the action's ramp or controller step
         self.faults = faults
-        return self._frames(now, slip)
+        return self.out.due(counters.ticks - 1, now, modes.state, self.pressure, faults, target, wp - wt, counters)
 
-    def _frames(self, now: float, slip: float) -> list[can.Message]:
-        k = self.counters.ticks - 1
-        frames = []
-        if k % self._command_every == 0:
-            frames.append(
-                self.tx.frame(
-                    "TCC_COMMAND",
-                    {
-                        "TccMode": float(self.state),
-                        "ClutchPressureCmd": self.pressure / PA_PER_KPA,
-                    },
-                    now,
-                )
-            )
-        if k % self._status_every == 0:
-            frames.append(self.status_frame(now, slip))
-        if k % self._diag_every == 0:
-            frames.append(self.diag_frame(now))
-        if self._diag2_every and k % self._diag2_every == self._diag2_every // 2:  # half a cycle after TCU_DIAG
-            frames.append(self.diag2_frame(now))
-        return frames
+    def status_frame(self, now: float, slip: float | None = None) -> can.Message:
+        """TCU_STATUS now; ``slip`` (rad/s) defaults to the measured one."""
+        slip = self.inputs.omega_p - self.inputs.omega_t if slip is None else slip
+        return self.out.status(self.modes.state, self.faults, self.slip_target, slip, now)
 
     def diag_frame(self, now: float) -> can.Message:
-        """TCU_DIAG: counters saturate at their signal's maximum and ``CounterSaturated`` then says so (a
-        reader cannot mistake a stopped counter for a quiet bus); ``RxFlood`` while an ID is flooded."""
-        c = self.counters
-        raw = {
-            "OverrunCount": (c.overruns, 65535),
-            "RejectedFrames": (self.rx.rejected_total, 65535),
-            "FailSafeEntries": (c.failsafe_entries, 255),
-            "ForeignCommandFrames": (c.foreign_commands, 255),
-        }
-        values = {name: float(min(v, top)) for name, (v, top) in raw.items()}
-        values["CounterSaturated"] = float(any(v >= top for v, top in raw.values()))
-        values["RxFlood"] = float(self.rx.flooded(now))
-        return self.tx.frame("TCU_DIAG", values, now)
-
-    DIAG2_ROLLING: tuple[tuple[str, int], ...] = (
-        ("OutputGaps", 16),
-        ("TxFailures", 4096),
-        ("StaleFrames", 4096),
-        ("FloodWindows", 256),
-        ("ResidualAlarms", 256),
-        ("StaleSamples", 256),
-    )
-    """TCU_DIAG2's signals and their modulus (2^length)."""
+        return self.out.diag(self.counters, now)
 
     def diag2_counts(self) -> dict[str, int]:
         """The full counts TCU_DIAG2 reports (before the modulus), by signal name."""
-        c = self.counters
-        return {
-            "OutputGaps": c.output_gaps,
-            "TxFailures": c.tx_failures,
-            "StaleFrames": self.rx.counts[Classification.STALE],
-            "FloodWindows": self.rx.floods,
-            "ResidualAlarms": c.residual_alarms,
-            "StaleSamples": c.stale_samples,
-        }
+        return self.out.diag2_counts(self.counters)
 
     def diag2_frame(self, now: float) -> can.Message:
-        """TCU_DIAG2: the counters TCU_DIAG has no room for, as rolling counters (count modulo 2^length: they
-        never stop; a reader takes the difference of consecutive frames modulo 2^length)."""
-        counts = self.diag2_counts()
-        return self.tx.frame("TCU_DIAG2", {n: float(counts[n] % m) for n, m in self.DIAG2_ROLLING}, now)
-
-    def status_frame(self, now: float, slip: float | None = None) -> can.Message:
-        from tcu.faults import fault_signals  # one 1-bit signal per flag (the DBC's FaultXxx)
-
-        slip = self.omega_p - self.omega_t if slip is None else slip
-        return self.tx.frame(
-            "TCU_STATUS",
-            {
-                "TccState": float(self.state),
-                "ActiveController": float(self.controller.code),
-                **fault_signals(self.faults),
-                "SlipTarget": self.slip_target * RPM_PER_RAD_S,
-                "MeasuredSlip": slip * RPM_PER_RAD_S,
-                "EstDisturbance": self.controller.record.disturbance if self.state == TccState.SLIP else 0.0,
-            },
-            now,
-        )
+        return self.out.diag2(self.counters, now)
 
     @property
     def calibration(self) -> Calibration:
@@ -594,10 +316,7 @@ class TcuCore:
 
     def shutdown_frames(self, now: float) -> list[can.Message]:
         """Frames for an orderly stop: pressure 0 in OPEN mode and a final status frame."""
-        self.state = TccState.OPEN
+        self.modes.stop()
         self.pressure = 0.0
         self.controller.stage.reset(0.0)
-        return [
-            self.tx.frame("TCC_COMMAND", {"TccMode": float(TccState.OPEN), "ClutchPressureCmd": 0.0}, now),
-            self.status_frame(now),
-        ]
+        return [self.out.command(TccState.OPEN, 0.0, now), self.status_frame(now)]

@@ -38,7 +38,7 @@ def test_thesis_scenario_holds_slip_without_lockup(tcc_rig, controller, level):
     assert m["tracking_rms_rpm"] < 6.0
     assert m["failsafe_entries"] == 0 and not m["rejected_frames"]
     if controller in ("idobc", "ddobc"):
-        # entry into SLIP: predicted hand-over + target ramp (tcu/service.py); before them both DOBCs
+        # entry into SLIP: predicted hand-over + target ramp (tcu/handover.py); before them both DOBCs
         # went 39-49 RPM below the target in the 0.5 s after entry (measured with both disabled, seed 1)
         d = res.data
         entry = int(np.flatnonzero((d["mode"][1:] == 2) & (d["mode"][:-1] == 1))[0]) + 1

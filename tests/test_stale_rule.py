@@ -1,4 +1,4 @@
-"""The frozen-value rule (tcu/plausibility.py FreezeMonitor, tcu/service.py): an ideal, noise-free sender on
+"""The frozen-value rule (tcu/plausibility.py FreezeMonitor, tcu/rx_checks.py): an ideal, noise-free sender on
 a steady shaft is not a fault; a frozen sender is caught by its alive counter; a frozen value inside fresh
 frames is caught once the model says the shaft moved."""
 

@@ -1,4 +1,4 @@
-from plant_emulator.validation import closed_loop_comparison, slip_region_deviation
+from tcc_tools.validation import closed_loop_comparison, slip_region_deviation
 
 
 def test_linear_model_follows_the_nonlinear_one_in_the_slip_region():

@@ -6,7 +6,8 @@
 Sections: the loop margins of every design; the steady hold's low-passed error split into the firing
 band and the control band (why a 0.5 RPM target is out of reach for the metric as defined); the
 tip-in with a 30 %-weak clutch on the first drive, from a stored calibration and without learning;
-the tipout recovery; the summary of the physical-disturbance study per condition and controller.
+an unknown load against the same load reported at once; the tipout recovery; the summary of the
+physical-disturbance study per condition and controller.
 """
 
 from __future__ import annotations
@@ -107,6 +108,41 @@ def tipin_weak_clutch() -> None:
         )
 
 
+def _ecm_lag(lag: float) -> type:
+    import dataclasses
+
+    from plant_emulator.service import EmulatorCore
+
+    class Emulator(EmulatorCore):
+        def __init__(self, config, contract):  # type: ignore[no-untyped-def]
+            super().__init__(dataclasses.replace(config, ecm_lag=lag), contract)
+
+    return Emulator
+
+
+def unknown_against_told() -> None:
+    """The A/C load (15 N m on the pump shaft in 20 ms, unreported) against the same torque change told to
+    the TCU at once (a -15 N m tip-out in 20 ms, ENGINE_TORQUE without lag): what knowing the torque is
+    worth, and so what is left to gain on an unknown one."""
+    import tcc_tools.runner as runner
+
+    print("## unknown 15 N m load vs the same change reported at once (hold, seed 0): 5 Hz LP / raw peak, RPM")
+    base = runner.EmulatorCore
+    for c in CONTROLLERS:
+        unknown = run_closed_loop(RunSpec(controller=c, scenario="hold", disturbances=("accessory",))).metrics
+        runner.EmulatorCore = _ecm_lag(0.0)  # type: ignore[misc]
+        try:
+            told = run_closed_loop(
+                RunSpec(controller=c, scenario="hold", disturbances=("tipout:delta=-15,rise=0.02",))
+            ).metrics
+        finally:
+            runner.EmulatorCore = base  # type: ignore[misc]
+        print(
+            f"{c:6s} unknown {unknown['event_peak_dev_lp_rpm']:.1f} / {unknown['event_peak_dev_rpm']:.1f}, "
+            f"told {told['event_peak_dev_lp_rpm']:.1f} / {told['event_peak_dev_rpm']:.1f}"
+        )
+
+
 def tipout() -> None:
     print("## tipout scenario (10 %, seed 0): slip (50 ms mean) back within 20 RPM of target after the tip-in")
     for c in CONTROLLERS:
@@ -161,9 +197,15 @@ def study(path: str) -> None:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--study", metavar="CSV", help="summarise a physical-study results.csv too")
-    p.add_argument("--only", choices=("margins", "steady", "tipin", "tipout", "study"), help="one section")
+    p.add_argument("--only", choices=("margins", "steady", "tipin", "unknown", "tipout", "study"), help="one section")
     args = p.parse_args(argv)
-    sections = {"margins": margins, "steady": steady_floor, "tipin": tipin_weak_clutch, "tipout": tipout}
+    sections = {
+        "margins": margins,
+        "steady": steady_floor,
+        "tipin": tipin_weak_clutch,
+        "unknown": unknown_against_told,
+        "tipout": tipout,
+    }
     for name, fn in sections.items():
         if args.only in (None, name):
             fn()

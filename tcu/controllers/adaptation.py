@@ -30,7 +30,8 @@ side), and the band bounds it.
 
 Both are bounded (``band``, ``kiss_band``, relative to the nominal), learn only when the shell says so
 (held slip, no saturation, no fault, valid engine torque), move the level by at most ``level_rate``
-N·m/s (a jump of the calibration is a torque step inside the loop), and relax towards their prior
+N·m/s and no faster than a first-order lag of ``level_time`` (a jump of the calibration is a torque step
+inside the loop, and an adaptation as fast as the loop fights it), and relax towards their prior
 variance over ``forgetting_time`` (the calibration drifts).  Pure object: ``step`` takes dt.
 """
 
@@ -135,7 +136,8 @@ class ClutchAdaptation:
         kiss_band: tuple[float, float] = KISS_BAND,
         slope_filter_hz: float = 0.3,
         slope_torque_step: float = 3.0,
-        level_rate: float = 20.0,
+        level_rate: float = 50.0,
+        level_time: float = 0.3,
     ) -> None:
         if not (forgetting_time > 0 and filter_hz > 0 and noise_nm > 0 and 0 < band[0] < 1 < band[1]):
             raise ConfigError("clutch adaptation: forgetting time, filter, noise must be > 0 and band around 1")
@@ -152,6 +154,7 @@ class ClutchAdaptation:
         self.slow_w = 2.0 * math.pi * slope_filter_hz
         self.slope_torque_step = slope_torque_step
         self.level_rate = level_rate
+        self.level_time = level_time
         self._level_var0 = (kiss_sigma * nominal.torque_per_pa * nominal.kiss_pa) ** 2
         """Prior variance of the level ``k p_kiss``, N·m²."""
         self._slope_var0 = (gain_sigma * nominal.torque_per_pa) ** 2
@@ -215,7 +218,9 @@ class ClutchAdaptation:
         self.residual = err
         relax = dt / self.forgetting_time
         var = self.level_var + (self._level_var0 - self.level_var) * relax
-        gain = var / (var + self.noise_var)
+        # no faster than level_time: an adaptation inside the slip loop's band would be a second integrator
+        # fighting the controller's
+        gain = min(var / (var + self.noise_var), dt / self.level_time)
         step = self.level_rate * dt  # small steps: a jump of the calibration is a torque step in the loop
         self.offset -= min(max(gain * err, -step), step)
         self.level_var = (1.0 - gain) * var

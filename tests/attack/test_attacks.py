@@ -194,7 +194,9 @@ def test_forged_ramp_is_accepted_by_e2e_and_rejected_by_secoc(secoc):
 
 def test_forged_ramp_without_secoc_is_caught_by_the_residual_monitor():
     """E2E accepts every forged frame; the residual monitor (on by default) flags the speeds the model
-    cannot explain: IMPLAUSIBLE_SENSOR 437 ms after the ramp's onset (measured; asserted <= 500 ms), latched,
+    cannot explain: IMPLAUSIBLE_SENSOR 519 ms after the ramp's onset (measured; asserted <= 600 ms; the
+    observer follows the clutch line the TCU has learned, which no longer false-alarms a 30 %-mismatched
+    plant on a grade but takes ~80 ms longer here than the nominal line did), latched,
     so the TCU stays in FAIL_SAFE and does not re-engage into the forged speeds.  The forged ramp alone is a
     gentle braking's size (-200 RPM/s on 12.3 kg m^2, ~260 N m): the monitor sees the clutch's lock-up it
     causes (first at 237 ms), so this detection does not meet the 80 ms FTTI; SecOC does."""
@@ -211,7 +213,7 @@ def test_forged_ramp_without_secoc_is_caught_by_the_residual_monitor():
     assert m["injected_faults"]["forge_ramp"] == 3000 and m["rejected_frames"].get("WRONG_CRC", 0) == 0
     assert m["failsafe_entries"] == 1 and tcu.counters.failsafe_causes == {"IMPLAUSIBLE_SENSOR": 1}
     assert tcu.counters.residual_alarms >= 3 and tcu.residual_latched
-    assert 0.0 < detected <= 0.5 and released <= 0.6
+    assert 0.0 < detected <= 0.6 and released <= 0.7
     assert (mode[t > onset + detected] == TccState.FAIL_SAFE).all()  # latched: no re-engagement
     assert m["lockup_time_s"] < 0.5  # 3.2 s without the monitor
 
