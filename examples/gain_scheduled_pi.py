@@ -24,9 +24,9 @@ import math
 
 import numpy as np
 
+from tcc_shared.physics.converter import CapacityMap
+from tcc_shared.physics.linear_model import SLIP_ROW
 from tcu.controllers.registry import ControllerContext
-from tcu.converter import CapacityMap
-from tcu.linear_model import SLIP_ROW
 
 
 class GainScheduledPi:

@@ -22,11 +22,11 @@ from plant_emulator.events import parse_event
 from plant_emulator.faults import SPEED_FRAME_REMOVERS, fault_set
 from plant_emulator.scenario import BUILTIN, load_scenario
 from plant_emulator.service import EmulatorConfig, EmulatorCore
-from tcu.bus import check_log_path, open_bus, open_logger
-from tcu.cli import add_bus_options, add_run_options, run_node, secoc_setup
-from tcu.codec import Contract
-from tcu.errors import ConfigError, TccError
-from tcu.scheduler import deliver, send_all
+from tcc_shared.contract.codec import Contract
+from tcc_shared.errors import ConfigError, TccError
+from tcc_shared.node.bus import check_log_path, open_bus, open_logger
+from tcc_shared.node.cli import add_bus_options, add_run_options, run_node, secoc_setup
+from tcc_shared.node.scheduler import deliver, send_all
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -184,7 +184,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             check_log_path(args.log)
         bus = open_bus(args.interface, args.channel, args.bitrate, **fd_option)
         if args.mode == "lockstep":
-            # simulated time, written from the stated start epoch (tcu.bus.SIM_START_EPOCH)
+            # simulated time, written from the stated start epoch (tcc_shared.node.bus.SIM_START_EPOCH)
             listeners: list[can.Listener] = [open_logger(args.log, simulated=True)] if args.log else []
             t0 = time.perf_counter()
             old_handler = signal.signal(signal.SIGTERM, _interrupt)  # SIGTERM stops as Ctrl-C does

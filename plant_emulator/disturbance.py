@@ -74,7 +74,7 @@ def reading_gain(reading: str) -> tuple[str, float]:
     m = _SCALED.match(reading)
     if m and math.isfinite(float(m.group(1))) and float(m.group(1)) > 0:
         return "accel", float(m.group(1))
-    from tcu.errors import ConfigError
+    from tcc_shared.errors import ConfigError
 
     raise ConfigError(f"unknown disturbance reading {reading!r}; choose one of {', '.join(READINGS)} or accel-x<K>")
 
@@ -109,7 +109,7 @@ class ThesisDisturbance:
         reading: str = DEFAULT_READING,
     ) -> None:
         if not (math.isfinite(level_pct) and 0.0 <= level_pct <= 1000.0):
-            from tcu.errors import ConfigError
+            from tcc_shared.errors import ConfigError
 
             raise ConfigError(f"disturbance level must be in 0..1000 %, got {level_pct!r}")
         self.reading = reading

@@ -26,8 +26,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tcu.params import _param, _Validated
-from tcu.units import RAD_S_PER_RPM, RPM_PER_RAD_S
+from tcc_shared.physics.params import _param, _Validated
+from tcc_shared.units import RAD_S_PER_RPM, RPM_PER_RAD_S
 
 TWO_PI = 2.0 * math.pi
 
@@ -45,7 +45,7 @@ class EngineParams(_Validated):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        from tcu.errors import ConfigError
+        from tcc_shared.errors import ConfigError
 
         if self.cylinders < 1 or self.cylinders != int(self.cylinders):
             raise ConfigError(f"EngineParams.cylinders must be a positive whole number, got {self.cylinders}")

@@ -21,8 +21,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from plant_emulator.inputs import NO_INPUTS, PlantInputs
-from tcu.errors import ConfigError
-from tcu.units import PA_PER_KPA
+from tcc_shared.errors import ConfigError
+from tcc_shared.units import PA_PER_KPA
 
 INF = math.inf
 

@@ -38,8 +38,8 @@ from typing import Any
 import can
 
 from plant_emulator.reluctor import ReluctorSensor
-from tcu.codec import Contract, Transmitter, e2e_p01_crc
-from tcu.errors import ConfigError
+from tcc_shared.contract.codec import Contract, Transmitter, e2e_p01_crc
+from tcc_shared.errors import ConfigError
 
 
 @dataclass(frozen=True)

@@ -12,7 +12,7 @@ import math
 from collections import deque
 from dataclasses import dataclass
 
-from tcu.params import _param, _Validated
+from tcc_shared.physics.params import _param, _Validated
 
 
 @dataclass(frozen=True)

@@ -54,10 +54,10 @@ from plant_emulator.hydraulics import HydraulicParams, Hydraulics
 from plant_emulator.inputs import NO_INPUTS, PlantInputs
 from plant_emulator.plant import PlantDivergedError, PlantTruth
 from plant_emulator.reluctor import ReluctorParams, ReluctorSensor, prime_sensors
-from tcu.errors import ConfigError
-from tcu.linear_model import physical_form
-from tcu.params import NominalModel, _param, _Validated
-from tcu.units import RAD_S_PER_RPM, RPM_PER_RAD_S, rpm_to_rad_s
+from tcc_shared.errors import ConfigError
+from tcc_shared.physics.linear_model import physical_form
+from tcc_shared.physics.params import NominalModel, _param, _Validated
+from tcc_shared.units import RAD_S_PER_RPM, RPM_PER_RAD_S, rpm_to_rad_s
 
 __all__ = [
     "K_FACTOR_TABLE",

@@ -23,10 +23,10 @@ from plant_emulator.hydraulics import HydraulicParams, Hydraulics
 from plant_emulator.inputs import NO_INPUTS, PlantInputs
 from plant_emulator.reluctor import ReluctorParams, ReluctorSensor, prime_sensors
 from plant_emulator.torque_converter import ConverterState, TorqueConverter, steady_point
-from tcu.errors import ConfigError, TccError
-from tcu.linear_model import physical_form
-from tcu.params import ClutchParams, DrivelineParams, NominalModel, TorqueConverterParams
-from tcu.units import rpm_to_rad_s
+from tcc_shared.errors import ConfigError, TccError
+from tcc_shared.physics.linear_model import physical_form
+from tcc_shared.physics.params import ClutchParams, DrivelineParams, NominalModel, TorqueConverterParams
+from tcc_shared.units import rpm_to_rad_s
 
 
 @dataclass(frozen=True)
@@ -70,15 +70,14 @@ def perturbed(
 
     Independent draws can make a torus that is not a converter: from 20 % on, some seeds give a stator
     radius so far beyond the turbine's that the pressure head is negative at every flow and nothing
-    circulates (seed 5 at 20 %: stator 0.077 m against turbine 0.054 m).  Such a draw is rejected and the
-    whole model drawn again from the same seeded stream, so the plant stays a pure function of
-    ``(pct, seed, operating_point)`` and every seed that was physical keeps its plant.  Physical means:
-    steady forward flow and a positive pump torque at 1500 RPM at stall and at a speed ratio of 0.5,
-    and at ``operating_point`` (pump, turbine rad/s: the plant starts there in steady state); every
-    blade angle within 85 deg; a stall torque within 0.1-10 x the nominal's (at 50 %, seed 1 drew a
-    turbine inlet at 90 deg: a converter absorbing 0.1 N·m, whose plant diverged in 3 ms).  Nearer
-    coupling a mismatched torus may stop circulating early (seed 0 at 30 %: no steady flow at a speed
-    ratio of 0.9); the dynamic model runs through that, so it is not rejected.
+    circulates.  Such a draw is rejected and the whole model drawn again from the same seeded stream, so
+    the plant stays a pure function of ``(pct, seed, operating_point)`` and a seed whose first draw is
+    physical gets that draw.  Physical means: steady forward flow and a positive pump torque at 1500 RPM
+    at stall and at a speed ratio of 0.5, and at ``operating_point`` (pump, turbine rad/s: the plant
+    starts there in steady state); every blade angle within 85 deg; a stall torque within 0.1-10 x the
+    nominal's (a blade near 90 deg gives a converter that absorbs almost no torque and a plant that
+    diverges within milliseconds).  Nearer coupling a mismatched torus may stop circulating early (no
+    steady flow at a speed ratio of 0.9); the dynamic model runs through that, so it is not rejected.
     """
     if not (math.isfinite(pct) and 0.0 <= pct < 100.0):
         raise ConfigError(f"mismatch must be in 0..100 %, got {pct!r}")

@@ -35,7 +35,7 @@ from itertools import islice
 
 import numpy as np
 
-from tcu.errors import ConfigError
+from tcc_shared.errors import ConfigError
 
 TWO_PI = 2.0 * math.pi
 

@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from plant_emulator.events import Event, events_from_json
-from tcu.errors import ScenarioError
+from tcc_shared.errors import ScenarioError
 
 
 @dataclass(frozen=True)

@@ -23,11 +23,11 @@ from plant_emulator.faults import Injector, SensorFaults, split_specs
 from plant_emulator.kfactor import KFactorConfig, KFactorPlant
 from plant_emulator.plant import Plant, PlantConfig, perturbed
 from plant_emulator.scenario import Scenario, load_scenario
-from tcu.codec import Classification, Contract, Receiver, Transmitter
-from tcu.errors import ConfigError
-from tcu.params import NominalModel
-from tcu.secoc import KeyRing
-from tcu.units import PA_PER_KPA, RPM_PER_RAD_S, rpm_to_rad_s
+from tcc_shared.contract.codec import Classification, Contract, Receiver, Transmitter
+from tcc_shared.contract.secoc import KeyRing
+from tcc_shared.errors import ConfigError
+from tcc_shared.physics.params import NominalModel
+from tcc_shared.units import PA_PER_KPA, RPM_PER_RAD_S, rpm_to_rad_s
 
 PLANTS = ("nominal", "kfactor")
 

@@ -49,9 +49,9 @@ from typing import Any
 import numpy as np
 
 from plant_emulator.inputs import NO_INPUTS, PlantInputs
-from tcu.converter import FluidModel, SteadyPoint, steady_point
-from tcu.params import ClutchParams, TorqueConverterParams
-from tcu.units import RPM_PER_RAD_S
+from tcc_shared.physics.converter import FluidModel, SteadyPoint, steady_point
+from tcc_shared.physics.params import ClutchParams, TorqueConverterParams
+from tcc_shared.units import RPM_PER_RAD_S
 
 __all__ = ["ConverterOutputs", "ConverterState", "SteadyPoint", "TorqueConverter", "steady_point"]
 
@@ -158,9 +158,8 @@ class TorqueConverter:
         if q <= 0.0 and dq < 0.0:
             # the torus flow is pinned at zero (the integrator allows no reverse circulation): Q' = 0 is
             # then a constraint, and without its rho S Q' reaction the shafts are uncoupled (with Q = 0
-            # the fluid torques vanish too).  Integrating the unconstrained Q' while clamping Q fed that
-            # reaction to the shafts and ran the freewheeling stator up without bound in coast (measured:
-            # ~1.8 RPM per ms, past 3800 RPM on the nominal plant in the tipout scenario).
+            # the fluid torques vanish too).  The unconstrained Q''s reaction, fed to the shafts while Q
+            # is clamped, would run the freewheeling stator up without bound in coast.
             held = ws <= 0.0 and tau_s <= 0.0
             dwp, dwt, dq = fp / self.j_pump, ft / self.j_turbine, 0.0
             dws, reaction = (0.0, -tau_s) if held else (tau_s / self.tc.i_stator, 0.0)
@@ -213,10 +212,10 @@ class TorqueConverter:
         Returns ``rates(x, t_engine) -> (w_p', w_t', w_s', Q', phi', w_v')`` for the state ``x = (w_p,
         w_t, w_s, Q, phi, w_v)`` (rad/s, m^3/s, shaft twist rad, vehicle speed as turbine speed rad/s):
         :meth:`derivatives` (with ``keep=False``) of the converter, (2.1)-(2.4) with Hrovat's pressure
-        loss via :class:`~tcu.converter.FluidModel`, the clutch (2.5), the mass matrix of (2.6)-(2.9)
+        loss via :class:`~tcc_shared.physics.converter.FluidModel`, the clutch (2.5), the mass matrix of (2.6)-(2.9)
         with the one-way clutch and the flow pinned at zero, composed with the driveline the plant adds
         (shaft torque ``k phi + c (w_t - w_v)``, the road load of
-        :meth:`~tcu.params.DrivelineParams.road_load_torque`), written out with the same operations in
+        :meth:`~tcc_shared.physics.params.DrivelineParams.road_load_torque`), written out with the same operations in
         the same order, so it gives the same numbers bit for bit (``tests/test_kernels.py``).  The
         inputs held over the step are folded in once: pump-shaft torque ``t_pump`` added to the crank
         torque, stator torque ``t_stator``, the road-load constants ``road`` = (weight x rolling

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from plant_emulator.disturbance import ThesisDisturbance
-from tcu.units import RAD_S_PER_RPM, RPM_PER_RAD_S
+from tcc_shared.units import RAD_S_PER_RPM, RPM_PER_RAD_S
 
 
 def disturbance_series(

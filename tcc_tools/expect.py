@@ -27,7 +27,7 @@ from typing import Any
 import can
 import numpy as np
 
-from tcu.codec import COUNTER_MODULO, Contract, MessageSpec, e2e_p01_crc
+from tcc_shared.contract.codec import COUNTER_MODULO, Contract, MessageSpec, e2e_p01_crc
 
 FAILSAFE_BUDGET_S = 0.080
 """Fault to zero clutch pressure: the detection-plus-reaction budget (docs/contract.md, tcu/modes.py)."""
@@ -55,7 +55,7 @@ class BusTrace:
     ----------
     frames : list of can.Message
         Raw frames in arrival order, each with its ``timestamp``.
-    contract : tcu.codec.Contract
+    contract : tcc_shared.contract.codec.Contract
         The DBC the assertions read names, value tables, cycle times and E2E data IDs from.
     t0 : float
         Timestamp of trace time 0 (the frames' ``timestamp - t0`` is the time every message reports).

@@ -11,7 +11,7 @@ the 1 ms lockstep loop:
   A receiver gets that object as the sender left it (timestamp, ``channel`` and ``is_rx`` unchanged:
   the timestamps are the sender's, as ``virtual`` with ``preserve_timestamps=True``).  A node must
   therefore not change a frame's data in place after sending it, nor a received frame's data.
-  :func:`tcu.scheduler.deliver` re-stamps received frames, which is harmless in lockstep: every
+  :func:`tcc_shared.node.scheduler.deliver` re-stamps received frames, which is harmless in lockstep: every
   participant is stamped with the same simulated time.
 * **Filters act at the sender**, as a kernel's acceptance filter does: a frame that matches none of a
   receiver's ``can_filters`` never enters its queue, so ``recv(timeout=0)`` returns the next *matching*

@@ -5,7 +5,7 @@ circuit's lag and dead time.  This module measures each design's loop the way it
 object itself, stepped at 1 ms, is identified by impulse responses (it is linear away from its limits,
 with its estimators at their steady gains), and closed around the nominal physical model (2.31) with
 the driveline's compliance (:func:`compliant_model`), discretised by zero-order hold, the nominal
-actuator (dead time + first-order lag, :class:`~tcu.params.ActuatorParams`) and one tick of transport
+actuator (dead time + first-order lag, :class:`~tcc_shared.physics.params.ActuatorParams`) and one tick of transport
 on the bus.  Broken at the pressure command,
 
     L(z) = -C_y(z) P(z) A(z)
@@ -25,9 +25,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from tcc_shared.physics.linear_model import discretize, physical_form
+from tcc_shared.physics.params import NominalModel
 from tcu.controllers.slip import CONTROLLERS, ControllerConfig, make_slip_controller
-from tcu.linear_model import discretize, physical_form
-from tcu.params import NominalModel
 
 TICK = 1e-3
 
@@ -71,7 +71,7 @@ def compliant_model(nominal: NominalModel) -> tuple[np.ndarray, np.ndarray, np.n
     """The nominal linear model (2.31) with the turbine shaft's own inertia and the half-shafts'
     compliance instead of a rigid vehicle: ``x = [w_p, w_t, w_s, twist, w_v]``, input the clutch torque.
 
-    The TCU's design model (:func:`~tcu.linear_model.physical_form`) lumps the vehicle into the turbine,
+    The TCU's design model (:func:`~tcc_shared.physics.linear_model.physical_form`) lumps the vehicle into the turbine,
     which is right below the driveline's torsional mode (~17 Hz nominal) and 160x too stiff above it:
     the loop must keep its margins on this model, with the nominal shaft stiffness and damping."""
     m = physical_form(nominal)

@@ -19,8 +19,8 @@ from typing import Any
 
 import numpy as np
 
+from tcc_shared.errors import ConfigError
 from tcc_tools.metrics import EVENT_METRICS
-from tcu.errors import ConfigError
 
 STUDY_SET: dict[str, tuple[str, ...]] = {
     "none": (),
@@ -106,7 +106,7 @@ TRACE_KEYS = (
 def _engine_share() -> float:
     """Clutch-torque equivalent of 1 N·m of engine torque on the nominal slip dynamics, (1/J_p)/(1/J_p + 1/J_t):
     the part of the plant's slip disturbance the TCU is told through ENGINE_TORQUE."""
-    from tcu.linear_model import physical_form
+    from tcc_shared.physics.linear_model import physical_form
 
     j = physical_form().inertias
     return float((1.0 / j[0]) / (1.0 / j[0] + 1.0 / j[1]))

@@ -19,7 +19,7 @@ test suite needs.  Fixtures (each is a factory: call it with the run's parameter
     A sniffer: records every frame on a bus until ``.stop()`` (or the end of the test) and returns a
     :class:`~tcc_tools.expect.BusTrace`.
 ``tcc_contract``
-    The packaged DBC (:class:`tcu.codec.Contract`).
+    The packaged DBC (:class:`tcc_shared.contract.codec.Contract`).
 
 Controllers are given by name (``idobc``, a registered plug-in, ``MODULE:CLASS``) or as the class itself
 (:mod:`tcu.controllers.registry`).
@@ -44,8 +44,8 @@ from typing import Any
 import can
 import pytest
 
+from tcc_shared.contract.codec import Contract
 from tcc_tools.expect import BusAssertionError, BusTrace, trace_from_frames
-from tcu.codec import Contract
 
 __all__ = ["BusAssertionError", "BusRecorder", "BusTrace", "RigTrace", "controller_name", "vcan_available"]
 
@@ -187,8 +187,8 @@ def run_rig(
     """
     import tempfile
 
+    from tcc_shared.node.bus import SIM_START_EPOCH
     from tcc_tools.runner import RunSpec, run_closed_loop
-    from tcu.bus import SIM_START_EPOCH
 
     if isinstance(disturbances, str):
         disturbances = (disturbances,)
@@ -315,7 +315,7 @@ def tcc_vcan_rig(tcc_contract: Contract, tmp_path: Path) -> Any:
         emulator_args: tuple[str, ...] = (),
     ) -> BusTrace:
         _skip_without_vcan(channel)
-        from tcu.bus import SIM_START_EPOCH
+        from tcc_shared.node.bus import SIM_START_EPOCH
 
         bus = ["--interface", "socketcan", "--channel", channel, "--mode", "lockstep"]
         log = tmp_path / "vcan-emulator.log"
@@ -408,9 +408,9 @@ def run_plant(
     from plant_emulator.faults import fault_set
     from plant_emulator.scenario import load_scenario
     from plant_emulator.service import EmulatorConfig, EmulatorCore
-    from tcu.bus import open_bus
-    from tcu.errors import ConfigError
-    from tcu.scheduler import RealtimeScheduler
+    from tcc_shared.errors import ConfigError
+    from tcc_shared.node.bus import open_bus
+    from tcc_shared.node.scheduler import RealtimeScheduler
 
     if mode not in ("lockstep", "realtime"):
         raise ConfigError(f"mode must be 'lockstep' or 'realtime', got {mode!r}")
@@ -475,7 +475,7 @@ class BusRecorder:
     """Records every frame on a python-can bus in a background thread (a third participant)."""
 
     def __init__(self, contract: Contract, interface: str, channel: str | None, **kwargs: Any) -> None:
-        from tcu.bus import open_bus
+        from tcc_shared.node.bus import open_bus
 
         self.contract = contract
         self.bus = open_bus(interface, channel, **kwargs)

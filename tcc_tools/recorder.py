@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import can
 import numpy as np
 
-from tcu.codec import Contract
+from tcc_shared.contract.codec import Contract
 
 COLUMNS = (
     "t",

@@ -27,15 +27,15 @@ from plant_emulator.faults import fault_set
 from plant_emulator.plant import Plant, PlantDivergedError
 from plant_emulator.scenario import load_scenario
 from plant_emulator.service import EmulatorConfig, EmulatorCore
+from tcc_shared.contract.codec import Contract
+from tcc_shared.errors import ConfigError
+from tcc_shared.node.bus import open_logger
+from tcc_shared.node.scheduler import TickStats, deliver_in_process, send_in_process
 from tcc_tools.metrics import EVENT_METRICS, event_metrics, slip_metrics, steady_metrics
 from tcc_tools.recorder import Recorder
-from tcu.bus import open_logger
-from tcu.codec import Contract
 from tcu.controllers.adaptation import Calibration
 from tcu.controllers.design import Cancellation
 from tcu.controllers.slip import ControllerConfig
-from tcu.errors import ConfigError
-from tcu.scheduler import TickStats, deliver_in_process, send_in_process
 from tcu.service import TcuConfig, TcuCore
 
 _run_ids = itertools.count()

@@ -21,9 +21,9 @@ import sys
 from collections.abc import Sequence
 from typing import Any
 
+from tcc_shared.errors import ConfigError, TccError
 from tcc_tools.metrics import EVENT_METRICS, PHASE_METRICS
 from tcu.controllers.slip import CONTROLLERS
-from tcu.errors import ConfigError, TccError
 
 METRIC_ORDER = (*PHASE_METRICS, "pressure_max_kpa", "tick_us_median", "realtime_factor")
 
@@ -231,8 +231,8 @@ def cmd_levels(args: argparse.Namespace) -> int:
 
 def cmd_inject(args: argparse.Namespace) -> int:
     from plant_emulator.faults import run_injector_node
-    from tcu.bus import open_bus
-    from tcu.codec import Contract
+    from tcc_shared.contract.codec import Contract
+    from tcc_shared.node.bus import open_bus
 
     contract = Contract(args.dbc)
     bus = open_bus(args.interface, args.channel, args.bitrate)
@@ -253,7 +253,7 @@ def cmd_faults(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from tcu.cli import add_version_option
+    from tcc_shared.node.cli import add_version_option
 
     p = argparse.ArgumentParser(prog="tcc-study", description=__doc__.split("\n\n")[0])
     add_version_option(p)
@@ -350,7 +350,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
     s.add_argument("--out", required=True, metavar="DIR", help="results.csv, summary, figures")
     s.set_defaults(func=cmd_levels)
-    from tcu.cli import add_bus_options
+    from tcc_shared.node.cli import add_bus_options
 
     inj = sub.add_parser("inject", help="standalone injector node on a live bus (additive fault sets)")
     add_bus_options(inj)

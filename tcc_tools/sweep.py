@@ -25,8 +25,8 @@ from typing import Any
 
 import numpy as np
 
+from tcc_shared.errors import ConfigError
 from tcc_tools.metrics import PHASE_METRICS
-from tcu.errors import ConfigError
 
 CSV_FIELDS = (
     "plant",

@@ -23,10 +23,10 @@ import numpy as np
 
 from plant_emulator.disturbance import DEFAULT_READING, ThesisDisturbance
 from plant_emulator.scenario import load_scenario
+from tcc_shared.physics.linear_model import discretize, thesis_form
+from tcc_shared.units import RAD_S_PER_RPM, RPM_PER_RAD_S
 from tcc_tools.metrics import SlipMetrics
 from tcu.controllers.thesis import BALANCE_TORQUE, ThesisConfig, disturbance_estimate, make_thesis_controller
-from tcu.linear_model import discretize, thesis_form
-from tcu.units import RAD_S_PER_RPM, RPM_PER_RAD_S
 
 MEAN_RPM = 1600.0
 OPEN_SLIP_RPM = 300.0

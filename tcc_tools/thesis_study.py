@@ -48,7 +48,7 @@ from typing import Any
 import numpy as np
 
 from plant_emulator.disturbance import READINGS, reading_gain
-from tcu.errors import ConfigError
+from tcc_shared.errors import ConfigError
 
 CHOSEN_READING = "rpm-number"
 """The reading the study runs under (the calibration decision; see :func:`write_calibration`)."""

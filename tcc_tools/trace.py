@@ -27,10 +27,10 @@ import can
 import numpy as np
 from can.io.canutils import CAN_ERR_BUSERROR, CAN_ERR_FLAG
 
+from tcc_shared.contract.codec import Classification, Contract, Receiver
+from tcc_shared.errors import ConfigError
 from tcc_tools.metrics import SlipMetrics
 from tcc_tools.recorder import Recorder
-from tcu.codec import Classification, Contract, Receiver
-from tcu.errors import ConfigError
 
 BIN_S = 10e-6
 N_BINS = 100_000  # 10 us bins up to 1 s

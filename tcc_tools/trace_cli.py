@@ -19,7 +19,7 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
-from tcu.errors import ConfigError, TccError
+from tcc_shared.errors import ConfigError, TccError
 
 
 def _fmt(v: Any, nd: int = 2) -> str:
@@ -31,7 +31,7 @@ def _fmt(v: Any, nd: int = 2) -> str:
 
 
 def cmd_record(args: argparse.Namespace) -> int:
-    from tcu.bus import check_log_path, open_bus, open_logger
+    from tcc_shared.node.bus import check_log_path, open_bus, open_logger
 
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
         raise ConfigError(f"--duration must be a positive number of seconds, got {args.duration}")
@@ -71,8 +71,8 @@ def _selection(args: argparse.Namespace) -> Any:
 
 
 def cmd_inspect(args: argparse.Namespace) -> int:
+    from tcc_shared.contract.codec import Contract
     from tcc_tools.trace import inspect_file, strict_json
-    from tcu.codec import Contract
 
     selection = _selection(args)
     contract = Contract(args.dbc)
@@ -125,9 +125,9 @@ def cmd_inspect(args: argparse.Namespace) -> int:
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
+    from tcc_shared.contract.codec import Contract
     from tcc_tools.recorder import Recorder
     from tcc_tools.trace import check_figure_path, plot_trace, read_log
-    from tcu.codec import Contract
 
     out = check_figure_path(args.output)  # before reading a possibly long trace
     rec = Recorder(Contract(args.dbc), max_rows=200_000)
@@ -140,7 +140,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from tcu.cli import add_bus_options, add_version_option
+    from tcc_shared.node.cli import add_bus_options, add_version_option
 
     p = argparse.ArgumentParser(prog="tcc-trace", description=__doc__.split("\n\n")[0])
     add_version_option(p)

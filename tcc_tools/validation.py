@@ -26,11 +26,11 @@ import numpy as np
 
 from plant_emulator.plant import Plant, PlantConfig
 from plant_emulator.validation import save_figure, write_disturbance_figure
+from tcc_shared.physics.linear_model import physical_form
+from tcc_shared.physics.params import NominalModel
+from tcc_shared.units import RAD_S_PER_RPM, RPM_PER_RAD_S
 from tcc_tools.metrics import lowpass
 from tcu.controllers.slip import make_slip_controller
-from tcu.linear_model import physical_form
-from tcu.params import NominalModel
-from tcu.units import RAD_S_PER_RPM, RPM_PER_RAD_S
 
 
 @dataclass

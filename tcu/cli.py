@@ -9,43 +9,26 @@ bad input; 0 after an orderly stop (SIGINT/SIGTERM: pressure to zero, final stat
 from __future__ import annotations
 
 import argparse
-import contextlib
 import logging
 import math
-import signal
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import can
 
-from tcu.bus import check_log_path, open_bus, open_logger
-from tcu.codec import Contract
+from tcc_shared.contract.codec import Contract
+from tcc_shared.errors import ConfigError, TccError
+from tcc_shared.node.bus import check_log_path, open_bus
+from tcc_shared.node.cli import add_bus_options, add_run_options, package_version, run_node, secoc_setup
+from tcc_shared.units import RAD_S_PER_RPM, RPM_PER_RAD_S
 from tcu.controllers.adaptation import Calibration
 from tcu.controllers.slip import CONTROLLERS, make_slip_controller
-from tcu.errors import ConfigError, TccError
 from tcu.faults import FAILSAFE_CAUSES, Fault
-from tcu.scheduler import LockstepScheduler, RealtimeScheduler, send_all
 from tcu.service import TccState, TcuConfig, TcuCore
-from tcu.units import RAD_S_PER_RPM, RPM_PER_RAD_S
 
 log = logging.getLogger("tcu")
-
-
-def package_version() -> str:
-    """The installed distribution's version (``importlib.metadata``), as ``--version`` prints it."""
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        return version("tcc-hil")
-    except PackageNotFoundError:
-        return "unknown (tcc-hil is not installed: pip install -e .)"
-
-
-def add_version_option(p: argparse.ArgumentParser) -> None:
-    """``--version`` printing ``PROG tcc-hil VERSION`` (every console script has it)."""
-    p.add_argument("--version", action="version", version=f"%(prog)s (tcc-hil) {package_version()}")
 
 
 def setup_logging(verbose: bool) -> None:
@@ -134,50 +117,6 @@ class WatchedTcu:
         log.info("t=%.3f s %s -> %s: %s", now, before.name, after.name, cause)
 
 
-def add_bus_options(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("bus (python-can)")
-    g.add_argument("-i", "--interface", help="python-can interface, e.g. socketcan, virtual, pcan, kvaser")
-    g.add_argument("-c", "--channel", help="channel, e.g. vcan0, can0, PCAN_USBBUS1")
-    g.add_argument("-b", "--bitrate", type=int, help="bit/s (ignored by socketcan: set it with ip link)")
-
-
-def add_run_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--mode",
-        choices=("realtime", "lockstep"),
-        default="realtime",
-        help="realtime: 1 ms wall-clock tick; lockstep: one tick per received sensor sample",
-    )
-    p.add_argument("--duration", type=float, help="stop after this many seconds (default: run until stopped)")
-    p.add_argument(
-        "--log",
-        metavar="FILE",
-        help="log every frame sent and received (.log = candump -L, "
-        ".asc, .blf, .trc, .csv: any format python-can writes)",
-    )
-    p.add_argument("-v", "--verbose", action="store_true", help="print each state change (time, cause) and a summary")
-    p.add_argument(
-        "--secoc-keys",
-        metavar="FILE",
-        help="SecOC: authenticate the messages the DBC marks (SecOCKeyId) with the AES-128 keys in FILE "
-        "('KEY_ID HEX' per line; never logged); the 12-byte SPEED_SENSORS then needs a CAN FD bus",
-    )
-    add_version_option(p)
-
-
-def secoc_setup(args: argparse.Namespace, contract: Contract) -> tuple[Any, dict[str, Any]]:
-    """``(keys, bus options)`` for ``--secoc-keys``: the key ring (None without the option) and ``fd=True``
-    when an authenticated frame is longer than 8 bytes."""
-    path = getattr(args, "secoc_keys", None)
-    if not path:
-        return None, {}
-    from tcu.secoc import load_keys
-
-    keys = load_keys(path)
-    contract.check_keys(keys)
-    return keys, ({"fd": True} if contract.secoc_needs_fd() else {})
-
-
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="tcu", description=__doc__.split("\n\n")[0])
     add_bus_options(p)
@@ -208,62 +147,6 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add_run_options(p)
     return p
-
-
-def run_node(
-    prog: str,
-    args: argparse.Namespace,
-    bus: can.BusABC,
-    node: Any,
-    trigger_id: int | None,
-    shutdown: Callable[[float], list[can.Message]] | None,
-    summary: Callable[[], str],
-    announce: Callable[[float], list[can.Message]] | None = None,
-) -> int:
-    """Run ``node`` on ``bus`` with the scheduler ``args.mode`` asks for; orderly stop on signals."""
-    listeners: list[can.Listener] = []
-    if args.log:
-        # lockstep frames carry simulated time: the log writes it from the stated start epoch
-        listeners.append(open_logger(args.log, simulated=args.mode == "lockstep"))
-    if args.mode == "lockstep":
-        if trigger_id is None:
-            raise ConfigError("lockstep needs a trigger frame")
-        sched: RealtimeScheduler | LockstepScheduler = LockstepScheduler(
-            bus, node, trigger_id, listeners=listeners, announce=announce
-        )
-    else:
-        sched = RealtimeScheduler(bus, node, listeners=listeners)
-
-    def stop(_signum: int, _frame: object) -> None:
-        sched.stop.set()
-
-    old = signal.signal(signal.SIGTERM, stop)
-    try:
-        try:
-            stats = sched.run(args.duration)
-        except KeyboardInterrupt:
-            stats = sched.stats
-        if isinstance(sched, LockstepScheduler):
-            now, stamp = sched.sim_time, sched.sim_time
-        else:
-            now = sched.now()
-            stamp = sched.epoch0 + now
-        if shutdown is not None:
-            send_all(bus, node, shutdown(now), now, listeners, timestamp=stamp)
-    finally:
-        signal.signal(signal.SIGTERM, old)
-        for listener in listeners:
-            with contextlib.suppress(Exception):
-                listener.stop()
-        with contextlib.suppress(Exception):
-            bus.shutdown()
-    if args.verbose:
-        print(
-            f"{prog}: {stats.ticks} ticks, {stats.missed} missed, step median {stats.median_us():.1f} us, "
-            f"p99 {stats.p99_us():.1f} us; {summary()}",
-            file=sys.stderr,
-        )
-    return 0
 
 
 def load_calibration(path: str | None, controller: str) -> Calibration | None:

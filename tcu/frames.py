@@ -9,15 +9,15 @@ from typing import TYPE_CHECKING
 
 import can
 
-from tcu.codec import Classification, Contract, Receiver, Transmitter
+from tcc_shared.contract.codec import Classification, Contract, Receiver, Transmitter
+from tcc_shared.contract.secoc import KeyRing
+from tcc_shared.units import PA_PER_KPA, RPM_PER_RAD_S
 from tcu.faults import Fault, fault_signals
 from tcu.modes import TccState
-from tcu.secoc import KeyRing
-from tcu.units import PA_PER_KPA, RPM_PER_RAD_S
 
 if TYPE_CHECKING:
+    from tcu.config import TcuCounters
     from tcu.controllers.slip import SlipController
-    from tcu.service import TcuCounters
 
 
 class TcuFrames:

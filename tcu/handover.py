@@ -12,13 +12,13 @@ from __future__ import annotations
 import math
 from typing import TYPE_CHECKING
 
+from tcc_shared.units import RPM_PER_RAD_S
 from tcu.controllers.estimators import FirstOrderFilter
 from tcu.faults import Fault
-from tcu.units import RPM_PER_RAD_S
 
 if TYPE_CHECKING:
+    from tcu.config import TcuConfig
     from tcu.controllers.slip import SlipController
-    from tcu.service import TcuConfig
 
 _NOT_TORQUE = ~Fault.ENGINE_TORQUE_INVALID
 

@@ -23,7 +23,7 @@ import math
 from collections import deque
 from dataclasses import dataclass
 
-from tcu.errors import ConfigError
+from tcc_shared.errors import ConfigError
 
 MAX_MESSAGE = 4095
 """Largest message with a 12-bit FF_DL (classic CAN without the 32-bit escape), bytes."""

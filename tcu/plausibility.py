@@ -2,9 +2,9 @@
 
 E2E and the rule checks of :mod:`tcu.rx_checks` see corrupted, lost, frozen and physically impossible
 values; a forger who keeps counter and CRC right and moves a speed smoothly passes all of them.  This
-module runs a Luenberger observer of the nominal linear model (:func:`tcu.linear_model.physical_form`: pump,
-turbine and stator speed; the engine torque a known input; the clutch torque the TCU commands, through the
-nominal actuator lag) on the measured speeds.
+module runs a Luenberger observer of the nominal linear model
+(:func:`tcc_shared.physics.linear_model.physical_form`: pump, turbine and stator speed; the engine torque
+a known input; the clutch torque the TCU commands, through the nominal actuator lag) on the measured speeds.
 
 The residual is the **innovation** ``y - C x_hat`` of each speed, low-passed at 3 Hz (below the firing
 ripple), judged against a bound per speed -- not the rate of a disturbance estimate.  Why: for this
@@ -41,11 +41,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from tcc_shared.errors import ConfigError
+from tcc_shared.physics.linear_model import discretize, physical_form
+from tcc_shared.physics.params import NominalModel
+from tcc_shared.units import RAD_S_PER_RPM
 from tcu.controllers.design import observer_gain
-from tcu.errors import ConfigError
-from tcu.linear_model import discretize, physical_form
-from tcu.params import NominalModel
-from tcu.units import RAD_S_PER_RPM
 
 CALIBRATION_LAG = 3.0
 """s, the lag with which the residual observer follows the TCU's learned clutch calibration."""
@@ -95,9 +95,9 @@ class ResidualConfig:
 def discrete_plant(
     nominal: NominalModel, tick: float
 ) -> tuple[tuple[tuple[float, ...], ...], tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
-    """The nominal model (:func:`tcu.linear_model.physical_form`) at one sample per ``tick`` (ZOH), as plain
-    floats: ``(A_d, b_clutch, g_engine, e)`` -- the clutch-torque column, the engine-torque column and the
-    constant term."""
+    """The nominal model (:func:`tcc_shared.physics.linear_model.physical_form`) at one sample per ``tick``
+    (ZOH), as plain floats: ``(A_d, b_clutch, g_engine, e)`` -- the clutch-torque column, the engine-torque
+    column and the constant term."""
     model = physical_form(nominal)
     Ad, Bd = discretize(model.A, np.hstack([model.B, model.G_w[:, :1], model.e[:, None]]), tick, "zoh")
     return (

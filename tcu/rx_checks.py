@@ -2,7 +2,7 @@
 bus errors, and the input fault flags they raise (:class:`Inputs`).  Pure -- values and timestamps come
 in; no bus, clock or logging.
 
-Plausibility rules (constants in :class:`~tcu.service.TcuConfig`):
+Plausibility rules (constants in :class:`~tcu.config.TcuConfig`):
 
 * turbine faster than pump by more than ``max_reverse_slip_rpm`` *in drive*: while the engine-torque
   signal has reported at least ``drive_torque_min`` without a break for ``reverse_slip_settle``.  In
@@ -32,14 +32,14 @@ import math
 from collections import deque
 from typing import TYPE_CHECKING, Any
 
+from tcc_shared.units import RAD_S_PER_RPM, RPM_PER_RAD_S
 from tcu.faults import Fault
 from tcu.plausibility import FreezeMonitor, ResidualMonitor
-from tcu.units import RAD_S_PER_RPM, RPM_PER_RAD_S
 
 if TYPE_CHECKING:
-    from tcu.codec import Receiver, RxState
+    from tcc_shared.contract.codec import Receiver, RxState
+    from tcu.config import TcuConfig, TcuCounters
     from tcu.controllers.output_stage import OutputStage
-    from tcu.service import TcuConfig, TcuCounters
 
 
 def engine_torque(st: RxState) -> float:

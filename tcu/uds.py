@@ -27,13 +27,13 @@ from typing import Any
 
 import can
 
+from tcc_shared.contract.codec import Classification, Contract, FramePayload, RxState
+from tcc_shared.errors import ConfigError
+from tcc_shared.units import PA_PER_KPA, RPM_PER_RAD_S
 from tcu import __version__
-from tcu.codec import Classification, Contract, FramePayload, RxState
-from tcu.errors import ConfigError
 from tcu.faults import FAILSAFE_CAUSES, Fault
 from tcu.isotp import IsoTpConfig, IsoTpLink
 from tcu.service import TccState, TcuCore
-from tcu.units import PA_PER_KPA, RPM_PER_RAD_S
 
 # -- service IDs and negative response codes (ISO 14229-1 annex A.1) ----------------------------------
 

@@ -1,6 +1,6 @@
 import pytest
 
-from tcu.codec import Contract
+from tcc_shared.contract.codec import Contract
 
 
 @pytest.fixture(scope="session")

@@ -9,10 +9,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from tcc_shared.errors import ConfigError
+from tcc_shared.physics.converter import CapacityMap
+from tcc_shared.physics.params import NominalModel
 from tcu.controllers.adaptation import GAIN_BAND, KISS_BAND, Calibration, ClutchAdaptation
-from tcu.converter import CapacityMap
-from tcu.errors import ConfigError
-from tcu.params import NominalModel
 
 RPM = math.pi / 30
 NOMINAL = NominalModel()

@@ -9,9 +9,9 @@ import pytest
 
 from plant_emulator.scenario import load_scenario
 from plant_emulator.service import EmulatorConfig, EmulatorCore
+from tcc_shared.node.scheduler import RealtimeScheduler
 from tcc_tools.runner import RunSpec, run_closed_loop
 from tcu.controllers.slip import CONTROLLERS
-from tcu.scheduler import RealtimeScheduler
 from tcu.service import TccState, TcuConfig, TcuCore
 
 

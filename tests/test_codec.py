@@ -9,8 +9,16 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from tcu.codec import Classification, Contract, Receiver, Transmitter, bus_load, crc8_sae_j1850, frame_bits
-from tcu.errors import DbcError
+from tcc_shared.contract.codec import (
+    Classification,
+    Contract,
+    Receiver,
+    Transmitter,
+    bus_load,
+    crc8_sae_j1850,
+    frame_bits,
+)
+from tcc_shared.errors import DbcError
 
 
 def test_crc8_sae_j1850_check_value():
@@ -242,7 +250,7 @@ def test_packed_layout_encodes_and_decodes_exactly_as_cantools(contract, data):
 
 
 def test_packed_layout_refuses_what_it_cannot_represent(tmp_path):
-    from tcu.codec import PackedLayout
+    from tcc_shared.contract.codec import PackedLayout
 
     big_endian = cantools.database.can.Message(
         frame_id=1,

@@ -9,8 +9,8 @@ from pathlib import Path
 import can
 import pytest
 
-from tcu.codec import Classification, Contract, Receiver, Transmitter, e2e_p01_crc
-from tcu.errors import DbcError
+from tcc_shared.contract.codec import Classification, Contract, Receiver, Transmitter, e2e_p01_crc
+from tcc_shared.errors import DbcError
 from tcu.faults import FAULT_SIGNALS, Fault, faults_from_signals
 
 CONTRACT_MD = Path(__file__).resolve().parent.parent / "docs" / "contract.md"
@@ -148,7 +148,7 @@ def test_dbc_crc_comments_state_the_computation(contract):
 
 
 def test_e2e_timeout_cycles_zero_is_an_error_at_load(tmp_path):
-    src = (Path(__file__).resolve().parent.parent / "tcu" / "dbc" / "tcc.dbc").read_text()
+    src = (Path(__file__).resolve().parent.parent / "tcc_shared" / "contract" / "dbc" / "tcc.dbc").read_text()
     bad = re.sub(r'BA_ "E2ETimeoutCycles" BO_ 200 \d+;', 'BA_ "E2ETimeoutCycles" BO_ 200 0;', src)
     assert bad != src
     p = tmp_path / "bad.dbc"

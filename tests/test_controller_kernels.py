@@ -17,10 +17,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from tcc_shared.physics.linear_model import SLIP_ROW, physical_form, thesis_form
 from tcc_tools.runner import RunSpec, run_closed_loop
 from tcu.controllers.core import DDobcCore, DopcCore, IDobcCore, PiCore
 from tcu.controllers.slip import CONTROLLERS, PHYSICAL_W, ControllerConfig, make_slip_controller
-from tcu.linear_model import SLIP_ROW, physical_form, thesis_form
 
 RPM = 2 * math.pi / 60
 REL = 1e-9
@@ -175,7 +175,7 @@ class _RefAdaptation:
         self.residual = err
         relax = dt / self.forgetting_time
         var = self.level_var + (self._level_var0 - self.level_var) * relax
-        gain = var / (var + self.noise_var)
+        gain = min(var / (var + self.noise_var), dt / self.level_time)
         step = self.level_rate * dt
         self.offset -= min(max(gain * err, -step), step)
         self.level_var = (1.0 - gain) * var
@@ -192,9 +192,9 @@ class _RefAdaptation:
 def test_adaptation_bit_identical_to_its_reference():
     import struct
 
+    from tcc_shared.physics.converter import CapacityMap
+    from tcc_shared.physics.params import NominalModel
     from tcu.controllers.adaptation import Calibration, ClutchAdaptation
-    from tcu.converter import CapacityMap
-    from tcu.params import NominalModel
 
     nominal = NominalModel()
     cal = Calibration(1.0e-3, 0.9e5)

@@ -6,10 +6,10 @@ import math
 import numpy as np
 import pytest
 
+from tcc_shared.physics.linear_model import physical_form, thesis_form
 from tcu.controllers.core import equilibrium_state
 from tcu.controllers.slip import CONTROLLERS, make_slip_controller
 from tcu.controllers.thesis import make_thesis_controller
-from tcu.linear_model import physical_form, thesis_form
 
 RPM = 2 * math.pi / 60
 SETTLE_S = {"idobc": 0.25, "ddobc": 0.25, "dopc": 0.3, "pi": 0.7}  # stated in the README
@@ -68,8 +68,8 @@ def test_thesis_form_controllers_track_three_speeds(name):
 def test_band_below_the_kiss_point_in_drive_only():
     """A negative torque request goes below the nominal stroke pressure down to (1 - tolerance) of it in
     drive, never in coast; the capacity fed back there is 0 (the nominal clutch carries nothing)."""
+    from tcc_shared.physics.params import ClutchParams
     from tcu.controllers.output_stage import OutputStage
-    from tcu.params import ClutchParams
 
     stage = OutputStage(ClutchParams(), stroke_tolerance=0.25)
     stage.reset(stage.p_stroke)

@@ -1,11 +1,11 @@
 import numpy as np
 import pytest
 
+from tcc_shared.errors import DesignError
+from tcc_shared.physics.linear_model import SLIP_ROW, physical_form, thesis_form
 from tcu.controllers.core import DDobcCore, IDobcCore
 from tcu.controllers.design import augmented_model, design_regulator, design_uio, observer_gain
 from tcu.controllers.slip import PHYSICAL_W
-from tcu.errors import DesignError
-from tcu.linear_model import SLIP_ROW, physical_form, thesis_form
 
 FORMS = {
     "physical": (physical_form, PHYSICAL_W, [2.0 * 50, 2.0 * 60]),

@@ -5,10 +5,10 @@ import math
 import numpy as np
 import pytest
 
+from tcc_shared.physics.linear_model import SLIP_ROW, physical_form, thesis_form
 from tcu.controllers.core import IDobcCore, equilibrium_state
 from tcu.controllers.estimators import ScalarLms, ScalarRls
 from tcu.controllers.slip import PHYSICAL_W
-from tcu.linear_model import SLIP_ROW, physical_form, thesis_form
 
 
 def drive(core, m, d_of_t, seconds, dt=1e-3, x0=None):

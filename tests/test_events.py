@@ -7,7 +7,7 @@ import pytest
 from plant_emulator.events import KINDS, Disturbances, events_from_json, make_event, parse_event
 from plant_emulator.inputs import NO_INPUTS, PlantInputs
 from plant_emulator.plant import Plant, PlantConfig
-from tcu.errors import ConfigError
+from tcc_shared.errors import ConfigError
 
 
 def test_cli_form_parses_and_validates():

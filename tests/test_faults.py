@@ -9,8 +9,8 @@ import can
 import numpy as np
 import pytest
 
+from tcc_shared.contract.codec import Classification, Receiver, Transmitter
 from tcc_tools.runner import RunSpec, run_closed_loop
-from tcu.codec import Classification, Receiver, Transmitter
 
 
 def run(faults, level=25.0, controller="idobc"):
@@ -185,8 +185,8 @@ def test_faults_in_a_scenario_file_are_applied(tmp_path):
 def test_bad_fault_specs_are_config_errors(spec, needle):
     from plant_emulator.scenario import load_scenario
     from plant_emulator.service import EmulatorConfig, EmulatorCore
-    from tcu.codec import Contract
-    from tcu.errors import ConfigError
+    from tcc_shared.contract.codec import Contract
+    from tcc_shared.errors import ConfigError
 
     with pytest.raises(ConfigError, match=re.escape(needle)):
         EmulatorCore(EmulatorConfig(scenario=load_scenario("cruise"), faults=(spec,)), Contract())

@@ -7,10 +7,10 @@ import math
 import numpy as np
 import pytest
 
+from tcc_shared.physics.linear_model import physical_form
 from tcc_tools.margins import KNOBS, design_bandwidth, margins
 from tcu.controllers.core import equilibrium_state
 from tcu.controllers.slip import CONTROLLERS, ControllerConfig, make_slip_controller
-from tcu.linear_model import physical_form
 
 RPM = math.pi / 30
 

@@ -11,8 +11,8 @@ from hypothesis import strategies as st
 from plant_emulator.inputs import NO_INPUTS, PlantInputs
 from plant_emulator.plant import Plant, PlantConfig
 from plant_emulator.torque_converter import TorqueConverter
-from tcu.codec import COUNTER_MODULO, Transmitter
-from tcu.params import NominalModel
+from tcc_shared.contract.codec import COUNTER_MODULO, Transmitter
+from tcc_shared.physics.params import NominalModel
 
 RPM = 2 * math.pi / 60
 MODEL = NominalModel()

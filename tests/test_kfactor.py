@@ -14,9 +14,9 @@ from plant_emulator.engine import Engine, EngineParams
 from plant_emulator.inputs import NO_INPUTS, PlantInputs
 from plant_emulator.kfactor import KFactorConfig, KFactorPlant
 from plant_emulator.plant import Plant, PlantDivergedError, PlantTruth
-from tcu.errors import ConfigError
-from tcu.params import NominalModel
-from tcu.units import RPM_PER_RAD_S, rpm_to_rad_s
+from tcc_shared.errors import ConfigError
+from tcc_shared.physics.params import NominalModel
+from tcc_shared.units import RPM_PER_RAD_S, rpm_to_rad_s
 
 DT = 1e-3
 

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from tcu.linear_model import (
+from tcc_shared.physics.linear_model import (
     SLIP_ROW,
     controllability_matrix,
     discretize,

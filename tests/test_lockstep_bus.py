@@ -9,10 +9,10 @@ import can
 import numpy as np
 import pytest
 
+from tcc_shared.errors import ConfigError
 from tcc_tools.lockstep_bus import LockstepBus
 from tcc_tools.runner import BUSES, RunSpec, run_closed_loop
 from tcc_tools.study_cli import main as study_main
-from tcu.errors import ConfigError
 
 TIMING = {"tick_us_median", "tick_us_p99", "realtime_factor"}
 """Metrics that measure the machine, not the run."""
@@ -185,7 +185,7 @@ def test_realtime_services_close_the_loop_on_it(contract, channel):
     from the other thread).  Function, never timing: only that the loop closes."""
     from plant_emulator.scenario import load_scenario
     from plant_emulator.service import EmulatorConfig, EmulatorCore
-    from tcu.scheduler import RealtimeScheduler
+    from tcc_shared.node.scheduler import RealtimeScheduler
     from tcu.service import TccState, TcuConfig, TcuCore
 
     tcu_bus, emu_bus = _open(channel, 2)

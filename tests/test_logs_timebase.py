@@ -11,9 +11,9 @@ import time
 import can
 import pytest
 
+from tcc_shared.node.bus import SIM_START_EPOCH, open_logger
+from tcc_shared.node.scheduler import RealtimeScheduler
 from tcc_tools.runner import RunSpec, run_closed_loop
-from tcu.bus import SIM_START_EPOCH, open_logger
-from tcu.scheduler import RealtimeScheduler
 
 
 @pytest.fixture(scope="module")

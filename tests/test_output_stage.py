@@ -3,10 +3,10 @@ import math
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from tcc_shared.physics.params import ClutchParams
 from tcu.controllers.output_stage import OutputStage
 from tcu.controllers.slip import make_slip_controller
 from tcu.faults import Fault
-from tcu.params import ClutchParams
 
 ANY_FLOAT = st.floats(allow_nan=True, allow_infinity=True, width=64)
 

@@ -2,8 +2,8 @@ import math
 
 import pytest
 
-from tcu.errors import ConfigError
-from tcu.params import ClutchParams, NominalModel, TorqueConverterParams
+from tcc_shared.errors import ConfigError
+from tcc_shared.physics.params import ClutchParams, NominalModel, TorqueConverterParams
 
 
 def test_table_2_1_in_si():

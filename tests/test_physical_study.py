@@ -4,9 +4,9 @@ import csv
 
 import pytest
 
+from tcc_shared.errors import ConfigError
 from tcc_tools.physical_study import STUDY_SET, StudySpec, run_study
 from tcc_tools.study_cli import main
-from tcu.errors import ConfigError
 
 
 def test_reduced_study_writes_rows_table_and_figures(tmp_path):

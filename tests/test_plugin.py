@@ -9,12 +9,12 @@ import time
 import can
 import pytest
 
+from tcc_shared.errors import ConfigError
+from tcc_shared.node.scheduler import LockstepScheduler
 from tcc_tools.expect import BusAssertionError, BusTrace
 from tcc_tools.pytest_plugin import run_plant
 from tcu.controllers.registry import PLUGIN_CODE, PluggedCore, available, resolve
 from tcu.controllers.slip import CONTROLLERS, make_slip_controller
-from tcu.errors import ConfigError
-from tcu.scheduler import LockstepScheduler
 from tcu.service import TccState, TcuConfig, TcuCore
 
 pytest_plugins = ["pytester"]
@@ -246,7 +246,7 @@ def test_plant_fixture_against_an_in_process_tcu(tcc_contract):
 def test_bus_recorder_sniffs_a_virtual_bus(tcc_bus_recorder, tcc_contract):
     channel = f"sniff-{time.monotonic_ns()}"
     rec = tcc_bus_recorder("virtual", channel)
-    from tcu.codec import Transmitter
+    from tcc_shared.contract.codec import Transmitter
 
     tx = Transmitter(tcc_contract, ("TCC_COMMAND",))
     with can.Bus(interface="virtual", channel=channel) as bus:

@@ -15,14 +15,14 @@ from typing import Any
 import numpy as np
 import pytest
 
+from tcc_shared.errors import ConfigError
+from tcc_shared.physics.linear_model import discretize, physical_form
+from tcc_shared.physics.params import NominalModel
+from tcc_shared.units import RAD_S_PER_RPM
 from tcc_tools.physical_study import CONDITIONS, STUDY_SET
 from tcc_tools.runner import RunSpec, run_closed_loop
-from tcu.errors import ConfigError
-from tcu.linear_model import discretize, physical_form
-from tcu.params import NominalModel
 from tcu.plausibility import ResidualConfig, ResidualMonitor
 from tcu.service import TcuConfig
-from tcu.units import RAD_S_PER_RPM
 
 CONTROLLERS = ("idobc", "ddobc", "dopc", "pi")
 

@@ -5,7 +5,7 @@ import math
 
 import can
 
-from tcu.codec import Classification, Receiver, Transmitter
+from tcc_shared.contract.codec import Classification, Receiver, Transmitter
 from tcu.service import TccState, TcuConfig, TcuCore
 
 
@@ -61,7 +61,7 @@ def test_diag2_round_trip_reports_every_counter_modulo_its_length(contract):
 def test_diag2_is_sent_every_100_ms_half_a_cycle_after_diag_and_matches_the_counters(contract):
     """In the frame schedule: TCU_DIAG at ticks 0, 100, ...; TCU_DIAG2 at 50, 150, ...; the decoded
     counters follow TcuCounters as send failures (reported by the scheduler) accumulate."""
-    from tcu.scheduler import send_all
+    from tcc_shared.node.scheduler import send_all
 
     core = TcuCore(TcuConfig(controller="pi", always_enabled=True), contract)
     bus = FailingBus()

@@ -2,7 +2,7 @@
 
 import can
 
-from tcu.scheduler import RealtimeScheduler
+from tcc_shared.node.scheduler import RealtimeScheduler
 
 
 class FakeClock:
@@ -103,7 +103,7 @@ def test_lockstep_emulator_judges_tcu_gone_from_the_tcus_own_frames(contract):
     from plant_emulator.cli import run_lockstep
     from plant_emulator.scenario import load_scenario
     from plant_emulator.service import EmulatorConfig, EmulatorCore
-    from tcu.codec import Transmitter
+    from tcc_shared.contract.codec import Transmitter
 
     channel = "lockstep-gone"
     emu_bus = can.Bus(interface="virtual", channel=channel)

@@ -162,7 +162,7 @@ def test_disturbance_readings_scale_and_shape():
 
     import pytest
 
-    from tcu.errors import ConfigError
+    from tcc_shared.errors import ConfigError
 
     op = (157.0, 152.0, 150.0)
 

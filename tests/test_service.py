@@ -6,7 +6,7 @@ import math
 import can
 import pytest
 
-from tcu.codec import Transmitter
+from tcc_shared.contract.codec import Transmitter
 from tcu.faults import Fault
 from tcu.service import TccState, TcuConfig, TcuCore
 

@@ -13,10 +13,10 @@ from plant_emulator.engine import EngineParams
 from plant_emulator.plant import Plant
 from plant_emulator.reluctor import ReluctorParams
 from plant_emulator.service import EmulatorConfig
+from tcc_shared.contract.codec import Classification, Transmitter
+from tcc_shared.physics.params import NominalModel
 from tcc_tools.runner import RunSpec, run_closed_loop
-from tcu.codec import Classification, Transmitter
 from tcu.faults import Fault
-from tcu.params import NominalModel
 from tcu.plausibility import FreezeMonitor
 from tcu.service import TccState, TcuConfig, TcuCore
 

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from plant_emulator.disturbance import ThesisDisturbance
+from tcc_shared.errors import ConfigError
 from tcc_tools.thesis_plant import run_thesis
 from tcc_tools.thesis_study import CHOSEN_READING, window_metrics
 from tcu.controllers.thesis import (
@@ -18,7 +19,6 @@ from tcu.controllers.thesis import (
     printed_rls_overflow_step,
     thesis_model,
 )
-from tcu.errors import ConfigError
 
 
 def test_printed_ddobc_observer_gain_is_L_over_zero():

@@ -5,8 +5,8 @@ import argparse
 import numpy as np
 import pytest
 
+from tcc_shared.errors import ConfigError
 from tcc_tools.thesis_study import add_thesis_parser, ci95, cmd_thesis, paired_test, window_metrics
-from tcu.errors import ConfigError
 
 
 def _data(slip):

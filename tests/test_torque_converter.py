@@ -5,7 +5,7 @@ import pytest
 
 from plant_emulator.plant import Plant, PlantConfig
 from plant_emulator.torque_converter import steady_point
-from tcu.params import TorqueConverterParams
+from tcc_shared.physics.params import TorqueConverterParams
 
 RPM = 2 * math.pi / 60
 TC = TorqueConverterParams()
@@ -68,7 +68,7 @@ def test_a_torus_that_cannot_circulate_is_a_clear_error():
     the speeds, not scipy's bracketing ValueError."""
     from dataclasses import replace
 
-    from tcu.errors import ConfigError
+    from tcc_shared.errors import ConfigError
 
     odd = replace(TC, r_stator=2.0 * TC.r_turbine)
     with pytest.raises(ConfigError, match="no steady forward flow at pump 1500 RPM"):
@@ -81,7 +81,7 @@ def test_every_mismatched_plant_is_a_working_converter_at_its_start(pct):
     redraw): every perturbed model has steady forward flow at the thesis start, builds a Plant, and is
     the same model when drawn again (a pure function of pct, seed and operating point)."""
     from plant_emulator.plant import perturbed
-    from tcu.params import NominalModel
+    from tcc_shared.physics.params import NominalModel
 
     start = (1500 * RPM, 1200 * RPM)
     for seed in range(40):
@@ -111,7 +111,7 @@ def test_extreme_mismatch_draws_stay_machines_that_integrate():
     0.1-10x the nominal's, and a plant that integrates its first 0.3 s with the clutch open (seed 1 drew
     a 90 deg turbine inlet, absorbed 0.1 N·m at stall and diverged in 3 ms before those bounds)."""
     from plant_emulator.plant import perturbed
-    from tcu.params import NominalModel
+    from tcc_shared.physics.params import NominalModel
 
     nominal = NominalModel()
     stall = steady_point(nominal.converter, 1500 * RPM, 0.0).pump_torque

@@ -34,7 +34,7 @@ def test_inspect_python_can_log_reproduces_the_run_metrics(contract, run_log):
 
 def test_candump_format_from_can_utils_and_measured_speed_fallback(contract, tmp_path):
     # lines exactly as `candump -L vcan0` prints them (no truth frames in this capture)
-    from tcu.codec import Transmitter
+    from tcc_shared.contract.codec import Transmitter
 
     tx = Transmitter(contract, ["SPEED_SENSORS"])
     lines = []

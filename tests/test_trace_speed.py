@@ -90,8 +90,8 @@ def test_candump_reader_gives_python_cans_frames(tmp_path):
 def test_candump_reader_raises_where_python_can_does(tmp_path):
     import pytest
 
+    from tcc_shared.errors import ConfigError
     from tcc_tools.trace import read_log
-    from tcu.errors import ConfigError
 
     path = tmp_path / "bad.log"
     path.write_text("(1.0) vcan0 123#0011\n(1.1) vcan0 12G#00\n")

@@ -1,4 +1,4 @@
-"""udp_multicast hands a node its own frames back (the group's loopback); :func:`tcu.bus.open_bus` drops
+"""udp_multicast hands a node its own frames back (the group's loopback); :func:`tcc_shared.node.bus.open_bus` drops
 them, so a TCU neither processes nor counts its own sends.  Measured on a real multicast group on this
 host; skipped only when the group does not carry a frame between two sockets here."""
 
@@ -11,10 +11,10 @@ from typing import Any
 import can
 import pytest
 
-from tcu.bus import OwnEchoFilter, open_bus
-from tcu.codec import Classification, Contract, Transmitter
-from tcu.errors import BusError
-from tcu.scheduler import deliver, send_all
+from tcc_shared.contract.codec import Classification, Contract, Transmitter
+from tcc_shared.errors import BusError
+from tcc_shared.node.bus import OwnEchoFilter, open_bus
+from tcc_shared.node.scheduler import deliver, send_all
 from tcu.service import TcuConfig, TcuCore
 
 GROUP = "239.74.163.2"

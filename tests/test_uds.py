@@ -14,8 +14,9 @@ from hypothesis import strategies as st
 
 from plant_emulator.scenario import load_scenario
 from plant_emulator.service import EmulatorConfig, EmulatorCore
-from tcu.codec import Contract
-from tcu.errors import ConfigError, DbcError
+from tcc_shared.contract.codec import Contract
+from tcc_shared.errors import ConfigError, DbcError
+from tcc_shared.units import RAD_S_PER_RPM
 from tcu.faults import Fault
 from tcu.isotp import IsoTpConfig, IsoTpLink, stmin_byte, stmin_seconds
 from tcu.service import TccState, TcuConfig, TcuCore
@@ -25,7 +26,6 @@ from tcu.uds import (
     ScenarioTester,
     UdsConfig,
 )
-from tcu.units import RAD_S_PER_RPM
 
 # -- ISO-TP ---------------------------------------------------------------------------------------------
 

@@ -23,8 +23,8 @@ from udsoncan.exceptions import NegativeResponseException  # noqa: E402
 
 from plant_emulator.scenario import load_scenario  # noqa: E402
 from plant_emulator.service import EmulatorConfig, EmulatorCore  # noqa: E402
+from tcc_shared.node.scheduler import RealtimeScheduler  # noqa: E402
 from tcu.faults import Fault  # noqa: E402
-from tcu.scheduler import RealtimeScheduler  # noqa: E402
 from tcu.service import TccState, TcuConfig, TcuCore  # noqa: E402
 from tcu.uds import DTCS, DiagnosticTcu, UdsConfig  # noqa: E402
 

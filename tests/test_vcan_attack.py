@@ -47,7 +47,7 @@ def _flood(stop: threading.Event, rate: float, sent: list[int]) -> None:
 def _wait_for_first_command(timeout: float = 120.0) -> None:
     """Block until the TCU sends its first TCC_COMMAND: a SIGTERM before its handler is installed would
     kill it (exit -15) instead of stopping it."""
-    from tcu.codec import Contract
+    from tcc_shared.contract.codec import Contract
 
     wait_for_frame(Contract().spec("TCC_COMMAND").frame_id, timeout=timeout)
 

@@ -33,7 +33,7 @@ def wait_for_id(frame_id, timeout=120.0):
 @pytest.fixture(scope="module")
 def tcu_realtime_log(tmp_path_factory):
     """The README's two processes in real time on vcan0, the TCU writing its own --log."""
-    from tcu.codec import Contract
+    from tcc_shared.contract.codec import Contract
 
     contract = Contract()
     log = tmp_path_factory.mktemp("vcanlogs") / "tcu.log"

@@ -62,7 +62,7 @@ def bench_controllers(steps: int) -> dict[str, dict[str, float]]:
 
 def bench_codec(n: int) -> dict[str, dict[str, float]]:
     """Frame encode and receive through the codec, and the bare signal packing against cantools'."""
-    from tcu.codec import Contract, Receiver, Transmitter
+    from tcc_shared.contract.codec import Contract, Receiver, Transmitter
 
     c = Contract()
     tx = Transmitter(c, ["SPEED_SENSORS"])
@@ -171,10 +171,10 @@ def _stage_run(path: str) -> dict[str, float]:
     import can
 
     from plant_emulator.plant import Plant
+    from tcc_shared.contract.codec import Contract
+    from tcc_shared.node.scheduler import deliver, deliver_in_process, send_all, send_in_process
     from tcc_tools.recorder import Recorder
     from tcc_tools.runner import RunSpec, build_nodes
-    from tcu.codec import Contract
-    from tcu.scheduler import deliver, deliver_in_process, send_all, send_in_process
 
     contract = Contract()
     generic = path == "generic-virtual"
@@ -291,7 +291,7 @@ def bench_trace(frames: int) -> dict[str, float]:
             # counted at the fork, a mark Linux carries across exec)
             code = (
                 "import re, resource, sys, time; from tcc_tools.trace import inspect_file;"
-                "from tcu.codec import Contract; t=time.perf_counter();"
+                "from tcc_shared.contract.codec import Contract; t=time.perf_counter();"
                 "r=inspect_file(sys.argv[1], Contract()); t=time.perf_counter()-t;"
                 "m=re.search(r'VmHWM:\\s+(\\d+)', open('/proc/self/status').read());"
                 "print(t, int(m.group(1)) if m else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, r['frames'])"

@@ -32,7 +32,7 @@ import can
 
 from plant_emulator.scenario import load_scenario
 from plant_emulator.service import EmulatorConfig, EmulatorCore
-from tcu.codec import Contract
+from tcc_shared.contract.codec import Contract
 from tcu.isotp import IsoTpLink
 from tcu.service import TcuConfig, TcuCore
 from tcu.uds import DiagnosticTcu, UdsConfig

@@ -20,10 +20,10 @@ from collections import defaultdict
 
 import numpy as np
 
+from tcc_shared.physics.params import ClutchParams
 from tcc_tools.metrics import lowpass
 from tcc_tools.runner import RunSpec, run_closed_loop
 from tcu.controllers.slip import CONTROLLERS
-from tcu.params import ClutchParams
 
 NOMINAL_GAIN = ClutchParams().torque_per_newton * ClutchParams().piston_area
 """N·m/Pa above the kiss point: the TCU's nominal clutch."""

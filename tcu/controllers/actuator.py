@@ -3,7 +3,8 @@
 The observers of the thesis' designs assume the commanded clutch torque acts at once; with a 20 ms lag
 and a few ms of dead time it does not, and an observer fed the command attributes the difference to the
 disturbance.  Fed the *predicted* applied pressure instead, its estimate is the disturbance the plant
-really sees.  Pure object; the nominal values are the TCU's calibration (:class:`~tcu.params.ActuatorParams`).
+really sees.  Pure object; the nominal values are the TCU's calibration
+(:class:`~tcc_shared.physics.params.ActuatorParams`).
 """
 
 from __future__ import annotations
@@ -11,7 +12,7 @@ from __future__ import annotations
 import math
 from collections import deque
 
-from tcu.params import ActuatorParams
+from tcc_shared.physics.params import ActuatorParams
 
 
 class ActuatorModel:

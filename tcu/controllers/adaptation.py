@@ -42,8 +42,8 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
-from tcu.converter import CapacityMap
-from tcu.errors import ConfigError
+from tcc_shared.errors import ConfigError
+from tcc_shared.physics.converter import CapacityMap
 
 GAIN_BAND = (0.5, 1.6)
 """Learned torque per Pa, relative to the nominal: wider than a lining's 20-30 % so the bound only

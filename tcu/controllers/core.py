@@ -1,4 +1,4 @@
-"""The four control laws as pure objects over a :class:`~tcu.linear_model.LinearModel` -- the same code
+"""The four control laws as pure objects over a :class:`~tcc_shared.physics.linear_model.LinearModel` -- the same code
 runs the thesis form (B = I, C = I, three inputs) and the physical single-input form.
 
 Every core has ``reset(y, u0)`` and ``step(y, r, u_applied, saturated, dt) -> u`` where ``y`` are the
@@ -16,7 +16,8 @@ the rising rate limit), -1 from below (the stroke-pressure floor), 0 otherwise. 
 estimators freeze on +1 only: there the clutch is pushed hardest, can stick, and the capacity (2.5) is
 not the torque transmitted, so the estimate would absorb clutch behaviour instead of the disturbance.
 On -1 the clutch torque is known to be zero, the estimate stays exact, and freezing it would deadlock
-the loop at the floor (measured: DA-DOPC then never left 60+ RPM of slip).
+the loop at the floor: the estimate that holds the request below the floor could never be revised, and
+the slip error would persist.
 
 Kernels.  Built with ``kernel=True`` a core also has ``step_floats``: the same equations in plain
 floats on tuples and lists (``step`` then calls it), for the 1 ms loop, where numpy's per-call overhead
@@ -34,6 +35,8 @@ from operator import mul
 
 import numpy as np
 
+from tcc_shared.errors import DesignError
+from tcc_shared.physics.linear_model import FloatArray, LinearModel
 from tcu.controllers.design import (
     AffineLaw,
     Cancellation,
@@ -45,8 +48,6 @@ from tcu.controllers.design import (
     observer_gain,
 )
 from tcu.controllers.estimators import EstimatorKind, FirstOrderFilter, ScalarLms, ScalarRls
-from tcu.errors import DesignError
-from tcu.linear_model import FloatArray, LinearModel
 
 MAX_SUBSTEP = 1e-3
 
@@ -487,11 +488,11 @@ class DopcCore:
     y*(k) and the actual output y(k)".  We implement exactly that, ``d_hat(k+1) = d_hat(k) + mu (y(k) -
     y*(k))``, with the sign that makes ``d_hat`` the disturbance *as predicted* in (3.14) (a slip above
     target means an unexplained push upwards).  The printed (3.18) mixes in the model prediction, which
-    with ``R > 0`` leaves a steady offset of ``rho/(1-rho)`` times the model's per-step drift (measured:
-    60+ RPM on the nonlinear plant); the tracking-error form is offset-free.  ``d_hat`` lives in output
-    space, per step.  Weighting: ``Q = I``, ``R = ||C_r B||^2 / q_over_r`` -- in the thesis form
-    (``C_r B = I``) exactly the thesis' Q/R ratio; in the physical form the same ratio gives the same
-    closed-loop contraction per step.  Unmeasured states are integrated open loop from their own rows.
+    with ``R > 0`` leaves a steady offset of ``rho/(1-rho)`` times the model's per-step drift; the
+    tracking-error form is offset-free.  ``d_hat`` lives in output space, per step.  Weighting:
+    ``Q = I``, ``R = ||C_r B||^2 / q_over_r`` -- in the thesis form (``C_r B = I``) exactly the thesis'
+    Q/R ratio; in the physical form the same ratio gives the same closed-loop contraction per step.
+    Unmeasured states are integrated open loop from their own rows.
     State in plain floats (``_x``, ``_dh``; the attributes give arrays).
     """
 

@@ -16,8 +16,8 @@ from typing import Literal
 import control
 import numpy as np
 
-from tcu.errors import DesignError
-from tcu.linear_model import FloatArray, LinearModel, controllable_subspace, observability_matrix
+from tcc_shared.errors import DesignError
+from tcc_shared.physics.linear_model import FloatArray, LinearModel, controllable_subspace, observability_matrix
 
 Cancellation = Literal["steady", "pinv"]
 

@@ -7,11 +7,10 @@ full pressure and lock the clutch -- exactly what slip control must avoid.
 
 Below the stroke pressure.  The nominal stroke (kiss) pressure ``F_s / A`` is a calibration, and a
 return spring's preload and a piston's area vary from part to part.  If the real kiss point is lower,
-the nominal stroke pressure already carries torque, and a stage floored there cannot take it away: on a
-30 %-mismatched plant (kiss point 40 kPa against 50 kPa nominal, thesis scenario) the clutch on that
-floor dragged the slip through zero while the controllers asked for less torque (measured: 38-45
-lock-ups per controller at 10 % disturbance; at 25 %, 1.9 s of slip below 5 RPM, nearly all of it on
-the floor).  So a negative torque request extends the inverse linearly below ``F_s / A``, down to
+the nominal stroke pressure already carries torque, and a stage floored there cannot take it away: the
+clutch on that floor drags the slip through zero (lock-up) while the controllers ask for less torque (a
+30 %-mismatched plant of the thesis scenario has its kiss point at 40 kPa against 50 kPa nominal).  So a
+negative torque request extends the inverse linearly below ``F_s / A``, down to
 ``(1 - stroke_tolerance) F_s / A``: on the nominal clutch that band carries no torque (the capacity fed
 back to the controller is 0 there, so the observers see what the nominal clutch does), on a clutch with
 a lower kiss point it is the authority the controller needs.  The floor keeps the piston stroked, so
@@ -19,10 +18,8 @@ the next apply has no fill dead time.
 
 Only in drive (slip >= 0).  With negative slip (coast: the turbine drives the engine) the clutch torque
 of (2.5) changes sign with ``tanh``, and less capacity no longer raises the slip, it deepens the coast.
-There the floor stays at the nominal kiss point (measured before the emulator had an idle governor,
-20 % mismatch, 25 % disturbance, 6 seeds: with the band in coast too the mean RMS error went from 77
-to 132 RPM; on one cruise run the engine, 900 RPM below the turbine, lost the clutch's drag that had
-pulled it back up).
+There the floor stays at the nominal kiss point: the band would take away the clutch's drag that pulls
+an engine running below the turbine back up, and the slip error would grow.
 """
 
 from __future__ import annotations
@@ -30,8 +27,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from tcu.errors import ConfigError
-from tcu.params import ClutchParams
+from tcc_shared.errors import ConfigError
+from tcc_shared.physics.params import ClutchParams
 
 
 @dataclass(frozen=True)

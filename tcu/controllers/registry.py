@@ -61,8 +61,8 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from tcc_shared.errors import ConfigError
 from tcu.controllers.core import CoreRecord
-from tcu.errors import ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -101,9 +101,9 @@ class ControllerContext:
 
     Attributes
     ----------
-    nominal : tcu.params.NominalModel
+    nominal : tcc_shared.physics.params.NominalModel
         The TCU's nominal driveline (converter, clutch, inertias, actuator).
-    model : tcu.linear_model.LinearModel
+    model : tcc_shared.physics.linear_model.LinearModel
         Its physical-form linearisation (states pump, turbine, stator speed; input clutch torque).
     config : tcu.controllers.slip.ControllerConfig
         The shell's tuning (e.g. ``pi_bandwidth``, ``feedforward``).
@@ -239,7 +239,7 @@ def resolve(name: str) -> ControllerEntry:
 
     Raises
     ------
-    tcu.errors.ConfigError
+    tcc_shared.errors.ConfigError
         One line naming the choices (unknown name) or the import problem (``MODULE:ATTRIBUTE``).
     """
     if not isinstance(name, str) or not name:

@@ -8,7 +8,7 @@ model, as printed and as tuned here.
 
 Design choices (physical form, from the nominal model only -- never from the emulator's parameters)
 -------------------------------------------------------------------------------------------------
-* Feedback: the slip mode's pole is moved to ``-slip_pole`` (15 rad/s: a 67 ms time constant, 3x slower
+* Feedback: the slip mode's pole is moved to ``-slip_pole`` (13 rad/s: a 77 ms time constant, 3x slower
   than the ~25 ms hydraulic lag + delay the nominal model does not contain); the other reachable pole
   (the stator mode, -9.8 1/s) is kept where it is -- moving it would need large gains on an estimated
   state.  The total-momentum mode is not reachable and is left alone (design notes §2).
@@ -26,17 +26,17 @@ from typing import Literal
 
 import numpy as np
 
+from tcc_shared.errors import ConfigError
+from tcc_shared.physics.converter import CapacityMap
+from tcc_shared.physics.linear_model import SLIP_ROW, FloatArray, LinearModel, physical_form
+from tcc_shared.physics.params import NominalModel
 from tcu.controllers.actuator import ActuatorLead, ActuatorModel
 from tcu.controllers.adaptation import Calibration, ClutchAdaptation
 from tcu.controllers.core import DDobcCore, DopcCore, IDobcCore, PiCore
 from tcu.controllers.design import Cancellation
 from tcu.controllers.estimators import EstimatorKind
 from tcu.controllers.output_stage import OutputStage
-from tcu.converter import CapacityMap
-from tcu.errors import ConfigError
 from tcu.faults import Fault
-from tcu.linear_model import SLIP_ROW, FloatArray, LinearModel, physical_form
-from tcu.params import NominalModel
 
 ControllerName = Literal["idobc", "ddobc", "dopc", "pi"]
 CONTROLLERS: tuple[ControllerName, ...] = ("idobc", "ddobc", "dopc", "pi")
@@ -146,7 +146,7 @@ PHYSICAL_W: FloatArray = np.array([[1.0, 0.0], [0.0, 1.0], [0.0, 0.0]])
 
 def _stator_pole(model: LinearModel) -> float:
     """Open-loop reachable eigenvalue that is not the slip mode (the stator mode)."""
-    from tcu.linear_model import controllable_subspace
+    from tcc_shared.physics.linear_model import controllable_subspace
 
     V = controllable_subspace(model.A, model.B)
     eig = np.linalg.eigvals(V.T @ model.A @ V).real

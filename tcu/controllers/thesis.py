@@ -40,7 +40,7 @@ The printed designs
 * **Constants.**  The printed designs use the thesis' model (2.31)/(2.45) *with* the constant term E of
   (2.27d, h), engine and load torque included (T_p = T_t = 50 N·m, the balance the study plant applies):
   ``d`` is then the random disturbance alone and every estimate starts at 0 (theta_0 = 0, (5.34)).  The
-  tuned cores are built on the fluid-only ``e`` and estimate the torques as part of d (as before).
+  tuned cores are built on the fluid-only ``e`` and estimate the torques as part of d.
 * Poles the thesis does not print are the tuned ones (feedback -20/-25/-30 rad/s, state observer
   -200/-220/-240 rad/s, "faster than the state feedback"; SVF pole 1000 rad/s).
 
@@ -58,12 +58,12 @@ from typing import Any, Literal
 
 import numpy as np
 
+from tcc_shared.errors import ConfigError
+from tcc_shared.physics.linear_model import FloatArray, LinearModel, thesis_form
+from tcc_shared.physics.params import TorqueConverterParams
 from tcu.controllers.core import DDobcCore, DopcCore, IDobcCore, PiCore
 from tcu.controllers.design import design_regulator, design_uio, observer_gain
 from tcu.controllers.estimators import EstimatorKind
-from tcu.errors import ConfigError
-from tcu.linear_model import FloatArray, LinearModel, thesis_form
-from tcu.params import TorqueConverterParams
 
 Variant = Literal["printed", "tuned"]
 VARIANTS: tuple[Variant, ...] = ("printed", "tuned")
@@ -450,7 +450,8 @@ def make_thesis_controller(
         Converter parameters (Table 2.1 by default).
     config : ThesisConfig, optional
     variant : ``"tuned"`` or ``"printed"``
-        ``tuned`` with the default config is the thesis-form controller the study ran before (bit for bit).
+        ``tuned``: the project's design (:class:`ThesisConfig` on the cores of :mod:`tcu.controllers.core`);
+        ``printed``: each design as the thesis prints it (module docstring).
     cancel : bool
         False builds the no-cancellation baseline (printed designs only; ``pi`` has none).
 

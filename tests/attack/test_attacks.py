@@ -16,10 +16,10 @@ import pytest
 
 import tcc_tools.runner as runner
 from plant_emulator.service import EmulatorCore
+from tcc_shared.contract.codec import Classification, Receiver, Transmitter
+from tcc_shared.contract.secoc import KeyRing, load_keys
+from tcc_shared.errors import ScenarioError
 from tcc_tools.runner import RunSpec, run_closed_loop
-from tcu.codec import Classification, Receiver, Transmitter
-from tcu.errors import ScenarioError
-from tcu.secoc import KeyRing, load_keys
 from tcu.service import TccState, TcuConfig, TcuCore
 
 KEYS = KeyRing({i: bytes([i]) * 16 for i in (1, 2, 3, 4)})
@@ -296,7 +296,7 @@ def test_bad_scenario_files_are_one_line_errors(tmp_path, content, needle):
 
 
 def test_counter_15_is_out_of_range_and_fd_on_a_classic_id_is_wrong_format(contract):
-    from tcu.codec import e2e_p01_crc
+    from tcc_shared.contract.codec import e2e_p01_crc
 
     rx = Receiver(contract, "TCU")
     f = Transmitter(contract, ["SPEED_SENSORS"]).frame("SPEED_SENSORS", {})

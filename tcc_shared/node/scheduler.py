@@ -13,7 +13,7 @@ Nodes have ``on_frame(msg, now)`` and ``tick(now) -> frames``; nothing below rea
 Frames handed to listeners (logs, recorders) are marked from the node's point of view: sent ones
 ``is_rx=False``, received ones ``is_rx=True`` (SocketCAN marks every frame from the local host as not
 received, which on vcan0 is every frame).  Their timestamps are on one base per run: simulated time in
-lockstep (a log adds its start epoch, :func:`tcu.bus.open_logger`), the epoch in real time.
+lockstep (a log adds its start epoch, :func:`tcc_shared.node.bus.open_logger`), the epoch in real time.
 """
 
 from __future__ import annotations
@@ -219,7 +219,7 @@ class RealtimeScheduler:
 
     def run(self, duration: float | None = None) -> TickStats:
         # Clock reads are kept to three per tick plus one per received frame: on a platform where a system
-        # call is expensive (User-Mode Linux: ~60 us each, measured) they are a large part of the budget.
+        # call is expensive (User-Mode Linux: ~60 us each) they are a large part of the budget.
         period, clock, stats = self.period, self.clock, self.stats
         self.start_time = start = clock()
         self.epoch0 = epoch0 = self.wall_clock()

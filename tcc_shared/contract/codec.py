@@ -23,9 +23,9 @@ an ID within a window than its sender can send (``flood_factor`` x the cycles of
 on that ID.  Optionally (a time base set by the real-time scheduler), frames older than their timeout when
 they reach the receiver -- queued during a stall -- are STALE.
 
-SecOC (``tcu.secoc``): a message whose DBC ``SecOCKeyId`` is set carries freshness and a truncated CMAC
+SecOC (``tcc_shared.contract.secoc``): a message whose DBC ``SecOCKeyId`` is set carries freshness and a truncated CMAC
 after its payload when the nodes are given keys; the frame is then ``SecOCFrameLength`` bytes long, CAN
-FD above 8 bytes.  Without keys the DBC payload travels as before.
+FD above 8 bytes.  Without keys the frame is the DBC payload alone.
 """
 
 from __future__ import annotations
@@ -46,15 +46,15 @@ from cantools.database import conversion as cantools_conversion
 from e2e import crc as e2e_crc
 from e2e import p01
 
-from tcu import secoc as secoc_mod
-from tcu.errors import ConfigError, DbcError
+from tcc_shared.contract import secoc as secoc_mod
+from tcc_shared.errors import ConfigError, DbcError
 
 COUNTER_MODULO = 15  # Profile 1 alive counter runs 0..14
 
 
 def packaged_dbc_path() -> Path:
     """Path of the DBC shipped with the package."""
-    return Path(str(resources.files("tcu") / "dbc" / "tcc.dbc"))
+    return Path(str(resources.files("tcc_shared.contract") / "dbc" / "tcc.dbc"))
 
 
 def crc8_sae_j1850(data: bytes) -> int:
@@ -460,7 +460,7 @@ class Transmitter:
     """Builds frames from the DBC with alive counter and CRC filled in.  Never raises in :meth:`frame`:
     values are clamped into the DBC range (non-finite values become the start value) and counted.
 
-    With ``keys``, messages the DBC marks for SecOC also get freshness and MAC (:mod:`tcu.secoc`)."""
+    With ``keys``, messages the DBC marks for SecOC also get freshness and MAC (:mod:`tcc_shared.contract.secoc`)."""
 
     def __init__(self, contract: Contract, names: Iterable[str], keys: secoc_mod.KeyRing | None = None) -> None:
         self.contract = contract

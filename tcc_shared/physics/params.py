@@ -30,7 +30,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
-from tcu.errors import ConfigError
+from tcc_shared.errors import ConfigError
 
 
 def _param(default: float, unit: str, source: str, *, positive: bool = True) -> Any:

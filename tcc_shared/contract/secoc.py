@@ -34,7 +34,7 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from tcu.errors import ConfigError
+from tcc_shared.errors import ConfigError
 
 MAC_BYTES = 3
 """24-bit truncated MAC (SecOC Profile 1)."""

@@ -36,8 +36,8 @@ import numpy as np
 import scipy.linalg
 from numpy.typing import NDArray
 
-from tcu.errors import DesignError
-from tcu.params import NominalModel, TorqueConverterParams
+from tcc_shared.errors import DesignError
+from tcc_shared.physics.params import NominalModel, TorqueConverterParams
 
 FloatArray = NDArray[np.float64]
 

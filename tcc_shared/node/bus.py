@@ -25,7 +25,7 @@ from typing import Any
 import can
 from can.interfaces.udp_multicast import UdpMulticastBus
 
-from tcu.errors import BusError, ConfigError
+from tcc_shared.errors import BusError, ConfigError
 
 LOG_SUFFIXES = (".log", ".asc", ".blf", ".trc", ".csv", ".txt", ".mf4", ".db")
 

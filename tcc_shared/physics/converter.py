@@ -14,9 +14,9 @@ from dataclasses import dataclass
 
 import scipy.optimize
 
-from tcu.errors import ConfigError
-from tcu.params import TorqueConverterParams
-from tcu.units import RPM_PER_RAD_S
+from tcc_shared.errors import ConfigError
+from tcc_shared.physics.params import TorqueConverterParams
+from tcc_shared.units import RPM_PER_RAD_S
 
 
 class FluidModel:

@@ -1,0 +1,1 @@
+"""Node shells: opening a python-can bus, the realtime and lockstep schedulers, shared CLI options."""
