@@ -107,9 +107,17 @@ def run_lockstep(
         heard[0] |= hit
         return hit
 
+    # wait for the TCU in slices, so that a stop request is seen within one slice even if the
+    # KeyboardInterrupt it raised was swallowed (one raised inside a finaliser is only printed)
+    waited = 0.0
     try:
-        deliver(bus, emu, 0.0, listeners, timestamp=0.0, until=from_tcu, timeout=first_timeout)
+        while not heard[0] and waited < first_timeout and not (stop is not None and stop.is_set()):
+            slice_s = min(FIRST_WAIT_SLICE, first_timeout - waited)
+            deliver(bus, emu, 0.0, listeners, timestamp=0.0, until=from_tcu, timeout=slice_s)
+            waited += slice_s
     except KeyboardInterrupt:  # Ctrl-C or SIGTERM (see main) before the TCU appeared
+        return 0, 0
+    if stop is not None and stop.is_set():
         return 0, 0
     if not heard[0]:
         raise ConfigError(
@@ -138,7 +146,15 @@ def run_lockstep(
     return k, late
 
 
+FIRST_WAIT_SLICE = 0.25
+"""s, the slice in which the lockstep master waits for the TCU's first frame."""
+
+_stopping = threading.Event()
+"""Set by SIGINT and SIGTERM: the lockstep loops also check it."""
+
+
 def _interrupt(_signum: int, _frame: object) -> None:
+    _stopping.set()
     raise KeyboardInterrupt
 
 
@@ -187,11 +203,17 @@ def main(argv: Sequence[str] | None = None) -> int:
             # simulated time, written from the stated start epoch (tcc_shared.node.bus.SIM_START_EPOCH)
             listeners: list[can.Listener] = [open_logger(args.log, simulated=True)] if args.log else []
             t0 = time.perf_counter()
-            old_handler = signal.signal(signal.SIGTERM, _interrupt)  # SIGTERM stops as Ctrl-C does
+            _stopping.clear()
+            old_term = signal.signal(signal.SIGTERM, _interrupt)  # SIGTERM stops as Ctrl-C does
+            old_int = signal.getsignal(signal.SIGINT) or signal.SIG_DFL
+            if old_int is not signal.SIG_IGN:  # a background job started with SIGINT ignored keeps it so
+                signal.signal(signal.SIGINT, _interrupt)
             try:
-                ticks, late = run_lockstep(bus, emu, contract, args.lockstep_timeout, listeners)
+                ticks, late = run_lockstep(bus, emu, contract, args.lockstep_timeout, listeners, stop=_stopping)
             finally:
-                signal.signal(signal.SIGTERM, old_handler)
+                signal.signal(signal.SIGTERM, old_term)
+                if old_int is not signal.SIG_IGN:
+                    signal.signal(signal.SIGINT, old_int)
                 for listener in listeners:
                     with contextlib.suppress(Exception):
                         listener.stop()

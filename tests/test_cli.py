@@ -185,6 +185,9 @@ def test_virtual_bus_without_sensor_frames_warns_once(contract, caplog):
 
 _SIGNAL_SCRIPT = """
 import os, signal, sys
+# a shell without job control starts background jobs with SIGINT ignored, and the child inherits that:
+# restore Python's own handler, as a terminal's Ctrl-C finds it
+signal.signal(signal.SIGINT, signal.default_int_handler)
 import plant_emulator.cli as cli
 real = cli.deliver
 def deliver(*a, **k):  # the signal arrives while the emulator waits for its TCU
