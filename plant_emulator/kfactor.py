@@ -49,6 +49,7 @@ import itertools
 import math
 from dataclasses import dataclass, field
 
+from plant_emulator.driver import SpeedHoldingDriver
 from plant_emulator.engine import Engine, EngineParams
 from plant_emulator.hydraulics import HydraulicParams, Hydraulics
 from plant_emulator.inputs import NO_INPUTS, PlantInputs
@@ -308,6 +309,7 @@ class KFactorPlant:
         self.k_shaft = p.shaft_stiffness / i2
         self.c_shaft = p.shaft_damping / i2
         self.engine = Engine(p.engine, config.seed)
+        self.driver = SpeedHoldingDriver(self.j_vehicle + self.j_turbine, config.driver_time_constant)
         self.hydraulics = Hydraulics(p.hydraulics, config.tick)
         self.pump_sensor = ReluctorSensor(p.pump_sensor, config.seed * 2 + 1)
         self.turbine_sensor = ReluctorSensor(p.turbine_sensor, config.seed * 2 + 2)
@@ -418,9 +420,8 @@ class KFactorPlant:
         self.hydraulics.reset()
         self.pump_sensor.reset()
         self.turbine_sensor.reset()
-        self.speed_target = op.omega_t
+        self.driver.reset(op.omega_t, op.pump_torque)
         self.engine_mean = op.pump_torque
-        self._driver_integral = op.pump_torque
         prime_sensors(self.pump_sensor, self.turbine_sensor, self.state.omega_p, self.state.omega_t)
         self.truth = PlantTruth(
             omega_p=op.omega_p,
@@ -432,13 +433,10 @@ class KFactorPlant:
             measured_turbine=self.turbine_sensor.sample(0.0),
         )
 
-    def driver_torque(self, dt: float) -> float:
-        """Slow speed-holding driver: PI on vehicle speed with the configured time constant, N m."""
-        tau = self.config.driver_time_constant
-        err = self.speed_target - self.state.omega_v
-        j = self.j_vehicle + self.j_turbine
-        self._driver_integral += j / tau**2 * err * dt
-        return self._driver_integral + 2.0 * j / tau * err
+    @property
+    def speed_target(self) -> float:
+        """The vehicle speed the driver holds, rad/s (turbine-equivalent)."""
+        return self.driver.target
 
     def step(
         self,
@@ -467,7 +465,7 @@ class KFactorPlant:
         """
         p = self.params
         pressure = self.hydraulics.step(pressure_command, dt) * inputs.hydraulic_gain
-        request = self.driver_torque(dt) if engine_mean_torque is None else engine_mean_torque
+        request = self.driver.step(self.state.omega_v, dt) if engine_mean_torque is None else engine_mean_torque
         st = self.state
         mean = self.engine.governed(request + inputs.engine_torque_delta, st.omega_p)
         self.engine_mean = mean

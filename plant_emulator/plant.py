@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from plant_emulator.disturbance import ThesisDisturbance
+from plant_emulator.driver import SpeedHoldingDriver
 from plant_emulator.engine import Engine, EngineParams
 from plant_emulator.hydraulics import HydraulicParams, Hydraulics
 from plant_emulator.inputs import NO_INPUTS, PlantInputs
@@ -186,6 +187,7 @@ class Plant:
         self.c_shaft = 2.0 * dl.shaft_damping_ratio * math.sqrt(self.k_shaft * j_red)
         self.converter = TorqueConverter(m.converter, m.clutch, self.j_pump, self.j_turbine)
         self.engine = Engine(config.engine, config.seed)
+        self.driver = SpeedHoldingDriver(self.j_vehicle + self.j_turbine, config.driver_time_constant)
         self.hydraulics = Hydraulics(config.hydraulics, config.tick)
         self.pump_sensor = ReluctorSensor(config.pump_sensor, config.seed * 2 + 1)
         self.turbine_sensor = ReluctorSensor(config.turbine_sensor, config.seed * 2 + 2)
@@ -230,23 +232,17 @@ class Plant:
         self.disturbance.reset()
         self.pump_sensor.reset()
         self.turbine_sensor.reset()
-        self.speed_target = op.omega_t
+        self.driver.reset(op.omega_t, op.pump_torque)
         self.engine_mean = op.pump_torque
-        self._driver_integral = op.pump_torque
         self.truth = PlantTruth(
             omega_p=op.omega_p, omega_t=op.omega_t, omega_s=op.omega_s, flow=op.q, engine_mean_torque=op.pump_torque
         )
         prime_sensors(self.pump_sensor, self.turbine_sensor, self.state.omega_p, self.state.omega_t)
 
-    def driver_torque(self, dt: float) -> float:
-        """Slow speed-holding driver: PI on turbine speed with the configured time constant."""
-        tau = self.config.driver_time_constant
-        err = self.speed_target - self.omega_v
-        j = self.j_vehicle + self.j_turbine
-        kp = j / tau * 2.0
-        ki = j / tau**2
-        self._driver_integral += ki * err * dt
-        return self._driver_integral + kp * err
+    @property
+    def speed_target(self) -> float:
+        """The vehicle speed the driver holds, rad/s (turbine-equivalent)."""
+        return self.driver.target
 
     def step(
         self,
@@ -262,7 +258,7 @@ class Plant:
         raise.  ``inputs`` are the physical disturbances of this step (:mod:`plant_emulator.events`).
         """
         pressure = self.hydraulics.step(pressure_command, dt) * inputs.hydraulic_gain
-        request = self.driver_torque(dt) if engine_mean_torque is None else engine_mean_torque
+        request = self.driver.step(self.omega_v, dt) if engine_mean_torque is None else engine_mean_torque
         mean = self.engine.governed(request + inputs.engine_torque_delta, self.state.omega_p)
         self.engine_mean = mean
         d = self.disturbance.step(dt)

@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from plant_emulator.driver import SpeedHoldingDriver
 from plant_emulator.plant import Plant, PlantConfig
 from plant_emulator.validation import save_figure, write_disturbance_figure
 from tcc_shared.physics.linear_model import physical_form
@@ -71,10 +72,7 @@ def closed_loop_comparison(
     pressure_nl = 0.0
     engaged = False
     lin_on = False
-    lin_integral = 0.0
-    lin_driver_target = 0.0
-    tau = plant.config.driver_time_constant
-    j_lin_vehicle = lin.inertias[1]
+    lin_driver = SpeedHoldingDriver(lin.inertias[1], plant.config.driver_time_constant)
     for k in range(n):
         t = k * dt
         tr = plant.truth
@@ -97,13 +95,10 @@ def closed_loop_comparison(
                 ws0 = -(s_row[0] * tr.omega_p + s_row[1] * tr.omega_t + lin.e[2]) / s_row[2]
                 x_lin = np.array([tr.omega_p, tr.omega_t, ws0])
                 ctrl_lin.reset(x_lin[0], x_lin[1], pressure_nl, tr.engine_mean_torque)
-                lin_integral = tr.engine_mean_torque
-                lin_driver_target = plant.speed_target
+                lin_driver.reset(plant.speed_target, tr.engine_mean_torque)
                 lin_on = True
             # the same driver model as the plant's, acting on the linear model's turbine speed
-            err = lin_driver_target - x_lin[1]
-            lin_integral += j_lin_vehicle / tau**2 * err * dt
-            engine = lin_integral + 2.0 * j_lin_vehicle / tau * err
+            engine = lin_driver.step(x_lin[1], dt)
             rec = ctrl_lin.step(x_lin[0], x_lin[1], s_ref, engine, dt)
             torque = ctrl_lin.stage.capacity(rec.pressure)
             load = dl.road_load_torque(x_lin[1], plant.grade)
