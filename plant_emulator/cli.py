@@ -8,7 +8,6 @@ a TCU over CAN (SocketCAN, any python-can adapter, or python-can's virtual bus).
 from __future__ import annotations
 
 import argparse
-import contextlib
 import math
 import signal
 import sys
@@ -25,7 +24,7 @@ from plant_emulator.service import EmulatorConfig, EmulatorCore
 from tcc_shared.contract.codec import Contract
 from tcc_shared.errors import ConfigError, TccError
 from tcc_shared.node.bus import check_log_path, open_bus, open_logger
-from tcc_shared.node.cli import add_bus_options, add_run_options, run_node, secoc_setup
+from tcc_shared.node.cli import add_bus_options, add_run_options, close_quietly, run_node, secoc_setup
 from tcc_shared.node.scheduler import deliver, send_all
 
 
@@ -214,11 +213,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 signal.signal(signal.SIGTERM, old_term)
                 if old_int is not signal.SIG_IGN:
                     signal.signal(signal.SIGINT, old_int)
-                for listener in listeners:
-                    with contextlib.suppress(Exception):
-                        listener.stop()
-                with contextlib.suppress(Exception):
-                    bus.shutdown()
+                close_quietly(bus, listeners)
             if args.verbose:
                 wall = time.perf_counter() - t0
                 print(

@@ -12,13 +12,11 @@ observer the innovation *is* the unexplained torque on a shaft, seen through the
 (steady state ``~ d / (J lambda)``), and it is what stays small when the speeds follow the torques that act on
 the shafts; a disturbance-estimate rate differentiates the same information and amplifies the firing
 ripple.  What discriminates a forgery from a physical disturbance is *which* consequence the model cannot
-explain.  The forged ramp itself (turbine -100 RPM in 0.5 s) is no discriminator: on the turbine shaft's
-12.3 kg m^2 (the reflected vehicle) it is a 260 N·m load, a gentle braking's size, and its turbine
-innovation (~13 RPM) overlaps the fault-free range (up to 11.7 RPM at a tip-out).  What a physical
+explain.  The forged ramp itself is no discriminator: on the turbine shaft's reflected vehicle inertia it is
+a gentle braking's load, and its turbine innovation overlaps the fault-free range.  What a physical
 disturbance never does is what the forgery makes the clutch do: the TCU raises the pressure against a
-slip that is not there, the clutch locks (true slip < 5 RPM 237 ms after the onset), and from then on the
-measured speeds stop responding to the commanded clutch torque -- the pump innovation, at most 38.8 RPM on
-every fault-free run, passes 60 RPM 0.43 s after the onset.  The monitor therefore detects the forgery's
+slip that is not there, the clutch locks, and from then on the measured speeds stop responding to the
+commanded clutch torque, which the pump innovation shows.  The monitor therefore detects the forgery's
 consequence, not its onset: it stops a lock-up held for seconds, it does not prevent the first one
 (SecOC does, by rejecting the frames).  Calibration, detection time and cost: BENCHMARKS.md,
 "Reliability and security".
@@ -235,11 +233,8 @@ class FreezeMonitor:
     clutch-torque ramp of ``torque_ramp`` N·m/s would move the shaft (``moved + torque_ramp t^2 / (2 J)``):
     a lining whose friction fades, or a kiss point that drifts, while the controller follows it, leaves the
     real torque and the speeds where they were while the commanded pressure -- and so the prediction --
-    moves.  Calibration (ideal, noise-free sensors and no firing pulses; the physical-disturbance set on
-    all five plant conditions and the five scenarios with all four controllers, 75 runs): the largest
-    prediction on a value that did not change was 0.65 of this bound (a tip-in reported late, 30 %
-    mismatched plant; a friction fade on the clutch -30 % plant reached 16.8 RPM after 0.31 s held);
-    2 RPM and 18 N·m/s (450 RPM/s^2 on the pump) are 1.5 x that envelope.
+    moves.  ``moved_rpm`` and ``torque_ramp`` are 1.5 x the largest prediction on an unchanged value over
+    the fault-free set with ideal sensors (BENCHMARKS.md, "Residual calibration").
 
     The clutch torque is a *lower bound* of what the real clutch does, so that an ideal sender's value,
     which stays put only while its shaft moves less than one step, is not judged frozen: the command

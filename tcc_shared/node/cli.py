@@ -77,6 +77,16 @@ def secoc_setup(args: argparse.Namespace, contract: Contract) -> tuple[Any, dict
     return keys, ({"fd": True} if contract.secoc_needs_fd() else {})
 
 
+def close_quietly(bus: can.BusABC, listeners: list[can.Listener]) -> None:
+    """Stop every listener (closing its log) and shut the bus down, each failure ignored: an orderly
+    stop must not be turned into a traceback by a peer that already went away."""
+    for listener in listeners:
+        with contextlib.suppress(Exception):
+            listener.stop()
+    with contextlib.suppress(Exception):
+        bus.shutdown()
+
+
 def run_node(
     prog: str,
     args: argparse.Namespace,
@@ -119,11 +129,7 @@ def run_node(
             send_all(bus, node, shutdown(now), now, listeners, timestamp=stamp)
     finally:
         signal.signal(signal.SIGTERM, old)
-        for listener in listeners:
-            with contextlib.suppress(Exception):
-                listener.stop()
-        with contextlib.suppress(Exception):
-            bus.shutdown()
+        close_quietly(bus, listeners)
     if args.verbose:
         print(
             f"{prog}: {stats.ticks} ticks, {stats.missed} missed, step median {stats.median_us():.1f} us, "
