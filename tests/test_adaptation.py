@@ -78,6 +78,18 @@ def test_an_unknown_load_moves_the_level_not_the_slope():
     assert cal.kiss_pa != NOM.kiss_pa  # the apparent kiss carries the load
 
 
+@pytest.mark.parametrize("event", ["misfire", "accessory"])
+def test_closed_loop_an_unreported_load_the_driver_answers_does_not_move_the_slope(event):
+    """Misfire or A/C load on the nominal plant: the driver holding the speed raises the engine torque in
+    step with the lost torque, so ENGINE_TORQUE is no instrument there.  The slope stays within 5 % of
+    the nominal (without the pedal-move gate it learned +60 % and +29 %)."""
+    from tcc_tools.runner import RunSpec, run_closed_loop
+
+    res = run_closed_loop(RunSpec(scenario="hold", duration=7.0, disturbances=(event,)), keep_nodes=True)
+    assert res.tcu is not None
+    assert res.tcu.calibration.torque_per_pa == pytest.approx(NOM.torque_per_pa, rel=0.05)
+
+
 def test_frozen_when_not_learning_and_when_the_torque_signal_is_invalid():
     ad = _adaptation()
     assert _drive(ad, Calibration(0.7 * NOM.torque_per_pa, NOM.kiss_pa), 1.0, learn=False) == NOM
@@ -153,3 +165,102 @@ def test_closed_loop_without_a_known_torque_move_learns_the_level_only(tmp_path)
     learned = res.tcu.calibration
     assert learned.torque_per_pa == pytest.approx(NOM.torque_per_pa, rel=0.02)
     assert learned.kiss_pa > 1.1 * NOM.kiss_pa
+
+
+# -- the learned line handed to the loop (tcu.controllers.slip.SlipController) ----------------------------
+
+
+class _ScriptedAdaptation:
+    """Stands in for ClutchAdaptation: returns ``next_cal`` once and holds it, at a given operating pressure."""
+
+    def __init__(self, cal: Calibration, operating_pressure: float) -> None:
+        self.calibration = cal
+        self.operating_pressure = operating_pressure
+        self.next_cal: Calibration | None = None
+
+    def reset(self, cal: Calibration | None = None) -> None:
+        pass
+
+    def step(self, wp, wt, te, p, dt, learn):
+        if learn and self.next_cal is not None:
+            self.calibration, self.next_cal = self.next_cal, None
+        return self.calibration
+
+
+def _held_pair(bumpless: bool, controller: str):
+    """Two identical controllers in a held slip; returns them after 0.5 s at the same inputs."""
+    from tcu.controllers.slip import ControllerConfig, make_slip_controller
+
+    pair = []
+    for _ in range(2):
+        c = make_slip_controller(controller, config=ControllerConfig(bumpless_calibration=bumpless))
+        c.adaptation = _ScriptedAdaptation(Calibration(NOM.torque_per_pa, NOM.kiss_pa, 1), 150e3)  # type: ignore[assignment]
+        c.reset(WP, WT, 150e3, 100.0)
+        pair.append(c)
+    for _ in range(500):
+        for c in pair:
+            c.step(WP, WT, WP - WT, 100.0, 1e-3, learn=False)
+    return pair
+
+
+def _after_update(pair, cal: Calibration, steps: int = 300) -> list[tuple[float, float]]:
+    """Pressures (Pa) of the pair for ``steps`` ticks after the first one learns ``cal``."""
+    learning, reference = pair
+    learning.adaptation.next_cal = cal
+    out = []
+    for _ in range(steps):
+        a = learning.step(WP, WT, WP - WT, 100.0, 1e-3, learn=True).pressure
+        b = reference.step(WP, WT, WP - WT, 100.0, 1e-3, learn=False).pressure
+        out.append((a, b))
+    return out
+
+
+@pytest.mark.parametrize("controller", ["idobc", "ddobc", "dopc", "pi"])
+def test_a_learned_level_makes_no_pressure_step_and_waits_for_the_next_engagement(controller):
+    """A level update of 12 N·m (kiss +20 kPa at the operating pressure): bumpless, the pressures of the
+    learning controller and of one that learned nothing stay equal tick for tick; applied at once, the
+    learning one's pressure moves towards the new line's.  After a reset the whole line is in use."""
+    shifted = Calibration(NOM.torque_per_pa, NOM.kiss_pa + 20e3, 2)
+    for a, b in _after_update(_held_pair(True, controller), shifted):
+        assert a == pytest.approx(b, abs=1e-6)
+    moved = _after_update(_held_pair(False, controller), shifted)
+    assert moved[0][0] == moved[0][1]  # the line changes after this tick's pressure
+    assert max(a - b for a, b in moved[:10]) > 15e3  # then the request maps through the new line
+    pair = _held_pair(True, controller)
+    _after_update(pair, shifted, steps=5)
+    learning = pair[0]
+    assert learning.handover_torque == pytest.approx(-NOM.torque_per_pa * 20e3)
+    learning.reset(WP, WT, learning.stage.pressure, 100.0)
+    assert learning.handover_torque == 0.0
+    assert learning.stage.p_stroke == shifted.kiss_pa
+
+
+def test_a_slope_update_acts_at_once_and_hands_nothing_over_at_its_pivot():
+    """A slope 20 % lower pivoting about the operating pressure: the line's torque there is unchanged, so
+    nothing is handed over, and the commanded pressure (above the pivot) rises at once -- the weaker
+    clutch needs more pressure for the torque of the excursion."""
+    pair = _held_pair(True, "pi")
+    pivot = 110e3  # the operating pressure, 40 kPa below the commanded 150 kPa
+    pair[0].adaptation.operating_pressure = pivot
+    k = 0.8 * NOM.torque_per_pa
+    pivoted = Calibration(k, pivot - NOM.torque_per_pa * (pivot - NOM.kiss_pa) / k, 2)
+    after = _after_update(pair, pivoted, steps=3)
+    assert pair[0].handover_torque == pytest.approx(0.0, abs=1e-9)
+    assert after[2][0] > after[2][1] + 5e3  # 40 kPa x 20 % = 10 kPa more, less the loop's answer
+
+
+def test_closed_loop_the_learned_level_leaves_no_steady_error_on_the_kfactor_plant(monkeypatch):
+    """On the K-factor plant the TCU's map is off, and the level learns about 26 N·m in the first second
+    of slip.  Applied at once that is a ramp inside the loop: the PI's mean slip error from 2 s after
+    SLIP entry is then several RPM; handed over at the next engagement it stays within 1 RPM."""
+    import functools
+
+    import tcc_tools.runner as runner
+    from tcu.controllers.slip import ControllerConfig
+
+    spec = runner.RunSpec(controller="pi", scenario="hold", duration=4.0, plant="kfactor", disturbances=("tipin",))
+    bumpless = runner.run_closed_loop(spec).metrics["steady_mean_rpm"]
+    monkeypatch.setattr(runner, "ControllerConfig", functools.partial(ControllerConfig, bumpless_calibration=False))
+    at_once = runner.run_closed_loop(spec).metrics["steady_mean_rpm"]
+    assert abs(bumpless) < 1.0
+    assert abs(at_once) > 2.0

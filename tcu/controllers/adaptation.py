@@ -24,15 +24,19 @@ ENGINE_TORQUE bias) is additive: learned as gain it scales the loop gain and can
 margin, learned as level it leaves the loop gain alone.  A pressure move with no engine-torque change is
 the controller answering an unknown load, not evidence of the slope, so it only moves the level.  The
 kiss pressure reported is therefore the *apparent* one (it absorbs those additive errors); the output
-stage keeps its floors at the nominal kiss point.  An engine governor that answers an unreported load
-moves ENGINE_TORQUE too; that biases the slope upwards (less pressure per N·m: a slower loop, the safe
-side), and the band bounds it.
+stage keeps its floors at the nominal kiss point.  A driver or an engine governor that answers an
+unreported load moves ENGINE_TORQUE too, in step with the load, which would bias the slope upwards
+(less pressure per N·m: a slower loop); such answers are slower than a pedal move, so the slope learns
+only in the half second after the engine torque moved at 40 N·m/s or faster, and the band bounds what
+remains.
 
 Both are bounded (``band``, ``kiss_band``, relative to the nominal), learn only when the shell says so
 (held slip, no saturation, no fault, valid engine torque), move the level by at most ``level_rate``
 N·m/s and no faster than a first-order lag of ``level_time`` (a jump of the calibration is a torque step
 inside the loop, and an adaptation as fast as the loop fights it), and relax towards their prior
-variance over ``forgetting_time`` (the calibration drifts).  Pure object: ``step`` takes dt.
+variance over ``forgetting_time`` (the calibration drifts).  How a learned level reaches the loop --
+at the next engagement, without a pressure step -- is :class:`tcu.controllers.slip.SlipController`'s.
+Pure object: ``step`` takes dt.
 """
 
 from __future__ import annotations
@@ -136,6 +140,8 @@ class ClutchAdaptation:
         kiss_band: tuple[float, float] = KISS_BAND,
         slope_filter_hz: float = 0.3,
         slope_torque_step: float = 3.0,
+        slope_move_rate: float = 40.0,
+        slope_move_window: float = 0.5,
         level_rate: float = 50.0,
         level_time: float = 0.3,
     ) -> None:
@@ -153,6 +159,8 @@ class ClutchAdaptation:
         self.kiss_band = kiss_band
         self.slow_w = 2.0 * math.pi * slope_filter_hz
         self.slope_torque_step = slope_torque_step
+        self.slope_move_rate = slope_move_rate
+        self.slope_move_window = slope_move_window
         self.level_rate = level_rate
         self.level_time = level_time
         self._level_var0 = (kiss_sigma * nominal.torque_per_pa * nominal.kiss_pa) ** 2
@@ -179,8 +187,15 @@ class ClutchAdaptation:
         self.slope_updates = 0
         self.residual = 0.0
         self._slow = [math.nan, math.nan, math.nan]
+        self._since_move = math.inf
         for f in self._filters:
             f.y = math.nan
+
+    @property
+    def operating_pressure(self) -> float:
+        """The low-passed pressure the level is learned at and the slope pivots about, Pa (NaN before the
+        first sample): a calibration update leaves the line's torque here changed by the level alone."""
+        return self._filters[3].y
 
     def step(
         self, omega_p: float, omega_t: float, engine_torque: float, pressure: float, dt: float, learn: bool
@@ -201,7 +216,7 @@ class ClutchAdaptation:
         b = 1.0 - a
         tp_in = self.map.pump_torque(omega_p, omega_t)
         # _Lp.step for the four filters (one cut-off): the first sample starts the filter
-        y = f_te.y
+        y = te_prev = f_te.y
         f_te.y = te = engine_torque if y != y else a * y + b * engine_torque
         y = f_tp.y
         f_tp.y = tp = tp_in if y != y else a * y + b * tp_in
@@ -209,6 +224,8 @@ class ClutchAdaptation:
         f_wp.y = wp = omega_p if y != y else a * y + b * omega_p
         y = f_p.y
         f_p.y = p = pressure if y != y else a * y + b * pressure
+        # a pedal move: the low-passed engine torque moving at least slope_move_rate (see _learn_slope)
+        self._since_move = 0.0 if abs(te - te_prev) >= self.slope_move_rate * dt else self._since_move + dt
         if not learn or wp_prev != wp_prev or p <= self.nominal.kiss_pa:
             return self.calibration
         torque = te - tp - self.j_pump * (wp - wp_prev) / dt  # (2.6) solved for the clutch torque
@@ -238,9 +255,13 @@ class ClutchAdaptation:
         ``y = k x`` whatever moved the pressure, but an unreported load moves ``x`` and ``y`` apart without
         moving ``z``, so ``k = sum(z y) / sum(z x)`` is not biased by it where least squares would be.  An
         engine that answers an unreported load (an idle or speed governor) moves ``z`` without ``x``: only
-        samples where the pressure moved as the engine torque asks (``x / z`` within the gain band) count.  The
-        update is the recursive form, each sample weighted per correlation time of the filtered signals,
-        from the prior's information."""
+        samples where the pressure moved as the engine torque asks (``x / z`` within the gain band) count.
+        A driver or a speed governor answering an unreported load also moves ``z``, in step with the load,
+        so the instrument is then correlated with the error; such answers are slower than a pedal move,
+        so samples count only within ``slope_move_window`` (0.5 s) of the low-passed engine torque moving
+        at ``slope_move_rate`` (40 N·m/s) or faster -- a tip-in of 30 N·m in 0.3 s moves at 100 N·m/s --
+        and with ``|z|`` of at least ``slope_torque_step`` (3 N·m).  The update is the recursive form,
+        each sample weighted per correlation time of the filtered signals, from the prior's information."""
         a = self._a_slow if dt == self._dt else math.exp(-self.slow_w * dt)
         for i, v in enumerate((p, torque, te)):
             m = self._slow[i]
@@ -251,7 +272,7 @@ class ClutchAdaptation:
         prior = self.noise_var / self._slope_var0
         # information (Pa^2) relaxes towards the prior's over the forgetting time, as the level's variance
         self.slope_info += (prior - self.slope_info) * dt / self.forgetting_time
-        if abs(z * self.nominal.torque_per_pa) < self.slope_torque_step:
+        if abs(z * self.nominal.torque_per_pa) < self.slope_torque_step or self._since_move > self.slope_move_window:
             return
         lo, hi = self.band
         if not 1.0 / hi <= x / z <= 1.0 / lo:

@@ -113,6 +113,9 @@ class ControllerConfig:
     nominal actuator lag: it cancels the lag's pole up to 1/(alpha tau); 1 disables it."""
     adaptation: bool = True
     """Learn the clutch's torque per Pa and kiss point in a held slip."""
+    bumpless_calibration: bool = True
+    """Hand a learned level of the clutch line to the loop at the next engagement, without a pressure step
+    (:class:`SlipController`); False: apply it at once."""
     kernels: bool = True
     """Run the cores' plain-float kernels (``step_floats``) in the 1 ms loop; ``False`` runs their numpy
     reference (``step`` on arrays).  They agree to rounding (``tests/test_controller_kernels.py``)."""
@@ -227,7 +230,15 @@ class SlipController:
       out (margins: :mod:`tcc_tools.margins`).
     * The observers integrate the clutch torque the actuator model predicts, not the command.
     * With ``adaptation`` the stage's calibration follows :class:`ClutchAdaptation` while the shell
-      allows learning (``learn``).
+      allows learning (``learn``).  With ``bumpless_calibration`` a change of the line's *level* is
+      handed to the loop at the next reset: the torque the new line adds at the adaptation's operating
+      pressure (where the slope pivots, so a slope update adds nothing there) joins a hand-over torque
+      ``b`` that is added to the request and taken out of the torque fed back to the core.  The learned
+      slope acts at once (the loop's gain, and the torque of the present excursion from the operating
+      point); a reset (the next engagement) starts from the whole learned line with ``b = 0``.  Why:
+      applied at once, each level update is a torque step inside the loop and the level's convergence a
+      ramp the loop follows with a steady error, where production TCUs apply an adapted clutch value at
+      the next engagement.
 
     Pure object.  ``step`` never raises: a non-finite input, state or output releases the clutch
     (0 Pa) and sets :attr:`Fault.CONTROLLER_NONFINITE`; the caller resets it before reuse.
@@ -246,6 +257,10 @@ class SlipController:
     """Steady clutch torque per N·m of engine torque in the core's law (the lead's gain)."""
     lead: ActuatorLead | None = None
     """Lead on the torque request against the actuator's lag."""
+    bumpless_calibration: bool = True
+    """Hand a learned level to the loop at the next reset (see above); False: at once."""
+    handover_torque: float = 0.0
+    """``b``, N·m: the learned line's torque at the commanded pressure less the core's line's."""
 
     _applied: float = 0.0
     _limit: int = 0
@@ -272,6 +287,7 @@ class SlipController:
         self.stage.reset(pressure)
         self.actuator.reset(self.stage.pressure)
         self._applied = self.stage.capacity(self.stage.pressure)
+        self.handover_torque = 0.0
         if self.lead is not None:
             self.lead.reset(self._applied)
         self._limit = 0
@@ -358,6 +374,7 @@ class SlipController:
             request = u0 + ff
             if self.lead is not None:
                 request = self.lead.step(request, dt)
+            request += self.handover_torque
             out = self.stage.step(request, dt, drive=omega_p >= omega_t)
             if out.nonfinite:
                 raise FloatingPointError
@@ -366,14 +383,19 @@ class SlipController:
                 ok = learn and te_valid and out.saturation == 0
                 cal = self.adaptation.step(omega_p, omega_t, engine_torque, applied, dt, ok)
                 if cal.updates and ok:
-                    self.stage.calibrate(cal.torque_per_pa, cal.kiss_pa)
+                    stage = self.stage
+                    if self.bumpless_calibration:  # the level's change: the lines compared at the pivot
+                        p = self.adaptation.operating_pressure
+                        old = stage.torque_per_pa * (p - stage.p_stroke)
+                        self.handover_torque += cal.torque_per_pa * (p - cal.kiss_pa) - old
+                    stage.calibrate(cal.torque_per_pa, cal.kiss_pa)
         except (FloatingPointError, ValueError, ArithmeticError, np.linalg.LinAlgError):
             self.stage.reset(0.0)
             self._applied, self._limit = 0.0, 0
             rec.pressure, rec.torque_request, rec.applied_torque = 0.0, math.nan, 0.0
             rec.saturation, rec.faults = 0, Fault.CONTROLLER_NONFINITE
             return rec
-        self._applied, self._limit = self.stage.capacity(applied), out.limit
+        self._applied, self._limit = self.stage.capacity(applied) - self.handover_torque, out.limit
         if out.saturation:
             faults |= Fault.OUTPUT_SATURATED
         rec.pressure, rec.torque_request, rec.applied_torque = out.pressure, request, out.applied_torque
@@ -437,4 +459,5 @@ def make_slip_controller(
         lead_time=cfg.torque_signal_latency if cfg.feedforward_lead else 0.0,
         ff_gain=ff_gain,
         lead=ActuatorLead(act.time_constant, cfg.actuator_lead) if cfg.actuator_lead < 1.0 else None,
+        bumpless_calibration=cfg.bumpless_calibration,
     )
