@@ -273,6 +273,18 @@ def _generate_build(spec: MessageSpec, tx: Transmitter) -> Any:
     return _compile(lines, ns, "build")
 
 
+def _generate_range_check(spec: MessageSpec) -> Any:
+    """``in_range(values) -> bool`` for one message: every signal of the decoded ``values`` within its DBC
+    range (NaN is not), tested in the DBC's signal order as one straight-line expression compiled once;
+    a missing signal raises KeyError."""
+    ns: dict[str, Any] = {}
+    terms = []
+    for i, (name, (lo, hi)) in enumerate(spec.ranges.items()):
+        ns[f"_n{i}"], ns[f"_lo{i}"], ns[f"_hi{i}"] = name, lo, hi
+        terms.append(f"_lo{i} <= values[_n{i}] <= _hi{i}")
+    return _compile(["def in_range(values):", f"    return {' and '.join(terms) or 'True'}"], ns, "in_range")
+
+
 @dataclass
 class MessageSpec:
     """Everything the codec derived from the DBC for one message."""
@@ -483,6 +495,10 @@ class Transmitter:
                     )
         self.clamped = 0
         self.encode_errors = 0
+        # per message: (spec, generated builder or None, E2E data ID or None, SecOC sender or None)
+        self._plans = {
+            n: (spec, self._build.get(n), spec.data_id, self._secoc.get(n)) for n, spec in self.specs.items()
+        }
 
     def reset(self) -> None:
         for n in self._counters:
@@ -491,22 +507,31 @@ class Transmitter:
     def payload(self, name: str, values: dict[str, float]) -> bytes:
         """Encode ``values`` (physical units) of message ``name``; counter and CRC (and, with SecOC,
         freshness and MAC) filled in."""
-        spec = self.specs[name]
-        build = self._build.get(name)
+        return bytes(self._data(name, values))
+
+    def _data(self, name: str, values: dict[str, float]) -> FramePayload:
+        """:meth:`payload` as the frame's own data buffer (one copy of the packed bytes, protected in
+        place), what :meth:`frame` sends."""
+        spec, build, data_id, sender = self._plans[name]
+        counter = 0
+        if data_id is not None:
+            counter = (self._counters[name] + 1) % COUNTER_MODULO
+            self._counters[name] = counter
         if build is not None:
-            counter = 0
-            if spec.e2e:
-                counter = (self._counters[name] + 1) % COUNTER_MODULO
-                self._counters[name] = counter
             try:
-                raw = bytearray(build(values, counter))
+                raw = FramePayload(build(values, counter))
             except Exception:
                 self.encode_errors += 1
-                raw = bytearray(spec.length)
-            if spec.e2e:
-                p01.e2e_p01_protect(raw, spec.data_id or 0, increment_counter=False)
-            sender = self._secoc.get(name)
-            return bytes(raw) if sender is None else sender.protect(raw)
+                raw = FramePayload(spec.length)
+        else:
+            raw = self._encode_fields(name, spec, values, counter)
+        if data_id is not None:
+            p01.e2e_p01_protect(raw, data_id, increment_counter=False)
+        return raw if sender is None else FramePayload(sender.protect(raw))
+
+    def _encode_fields(self, name: str, spec: MessageSpec, values: dict[str, float], counter: int) -> FramePayload:
+        """The payload before the CRC of a message without a generated builder (cantools packs it):
+        every signal clamped into its DBC range, counted, and the counter and a zero CRC put in."""
         data: dict[str, float] = {}
         get = values.get
         for sig, lo, hi, start in self._signals[name]:
@@ -516,31 +541,24 @@ class Transmitter:
                 self.clamped += 1
             data[sig] = v
         if spec.e2e:
-            counter = (self._counters[name] + 1) % COUNTER_MODULO
-            self._counters[name] = counter
             data[spec.counter_signal] = counter  # type: ignore[index]
             data[spec.crc_signal] = 0  # type: ignore[index]
         try:
-            raw = bytearray(spec.encode(data))
+            return FramePayload(spec.encode(data))
         except Exception:
             self.encode_errors += 1
-            raw = bytearray(spec.length)
-        if spec.e2e:
-            p01.e2e_p01_protect(raw, spec.data_id or 0, increment_counter=False)
-        sender = self._secoc.get(name)
-        if sender is not None:
-            return sender.protect(raw)
-        return bytes(raw)
+            return FramePayload(spec.length)
 
     def frame(self, name: str, values: dict[str, float], timestamp: float = 0.0) -> can.Message:
-        data = FramePayload(self.payload(name, values))
+        data = self._data(name, values)
+        n = len(data)
         return can.Message(
             arbitration_id=self.specs[name].frame_id,
             data=data,
             is_extended_id=False,
             timestamp=timestamp,
-            dlc=len(data),
-            is_fd=len(data) > 8,
+            dlc=n,
+            is_fd=n > 8,
         )
 
 
@@ -576,6 +594,10 @@ class RxState:
     length: int = 0
     """Expected frame length: the DBC's, or the SecOC frame length with SecOC on."""
     is_fd: bool = False
+    timeout: float = 0.0
+    """The message's receive timeout (``spec.timeout``), s."""
+    in_range: Any = None
+    """Whether decoded values are all within their DBC ranges (:func:`_generate_range_check`)."""
 
 
 @dataclass(frozen=True)
@@ -633,8 +655,18 @@ class Receiver:
                 st.secoc = secoc_mod.SecOCReceiver(keys, spec.secoc_key_id, spec.data_id or 0, spec.length)
                 st.length = spec.secoc_length
             st.is_fd = st.length > 8
+            st.timeout = spec.timeout
+            st.in_range = _generate_range_check(spec)
             self.rx[fid] = st
         self.own_tx = set() if node is None else contract.tx_ids(node)
+        # where each DBC ID goes: a receive state to check the frame against, or a verdict without checks
+        self._subscribed = {fid: st for fid, st in self.rx.items() if fid not in self.own_tx}
+        self._verdicts = {
+            fid: Classification.FOREIGN_TX if fid in self.own_tx else Classification.NOT_SUBSCRIBED
+            for fid in contract.by_id
+            if fid not in self._subscribed
+        }
+        self._max_step = self.policy.max_lost + 1
         self.counts: dict[Classification, int] = dict.fromkeys(Classification, 0)
         self.time_base: float | None = None
         self.floods = 0
@@ -685,14 +717,12 @@ class Receiver:
             return Classification.ERROR_FRAME
         if msg.is_remote_frame:
             return Classification.REMOTE_FRAME
-        fid = msg.arbitration_id
-        if msg.is_extended_id or fid not in self.contract.by_id:
+        if msg.is_extended_id:
             return Classification.UNKNOWN_ID
-        if fid in self.own_tx:
-            return Classification.FOREIGN_TX
-        st = self.rx.get(fid)
-        if st is None:
-            return Classification.NOT_SUBSCRIBED
+        fid = msg.arbitration_id
+        st = self._subscribed.get(fid)
+        if st is None:  # another node's message, this node's own (FOREIGN_TX), or not in the DBC
+            return self._verdicts.get(fid, Classification.UNKNOWN_ID)
         spec = st.spec
         base = self.time_base
         t_frame = now
@@ -700,7 +730,7 @@ class Receiver:
             ts = msg.timestamp
             if ts == ts:  # not NaN
                 t_frame = min(now, ts - base)
-                if now - t_frame > spec.timeout + 1e-9 and spec.cycle_time:
+                if now - t_frame > st.timeout + 1e-9 and spec.cycle_time:
                     # queued while this node stalled: the sender's data of then, not of now (not the
                     # sender's fault, so it does not count towards a flood either)
                     return Classification.STALE
@@ -714,7 +744,9 @@ class Receiver:
             if not st.secoc.verify(data, now):
                 return self._bad(st, Classification.WRONG_MAC, now)
             payload = data[: spec.length]
-        if spec.data_id is not None and not p01.e2e_p01_check(bytearray(payload), spec.data_id):
+        # the check reads its buffer without changing it, but takes only a mutable one
+        checked = payload if isinstance(payload, bytearray) else bytearray(payload)
+        if spec.data_id is not None and not p01.e2e_p01_check(checked, spec.data_id):
             if payload[1] & 0x0F == 0x0F and e2e_p01_crc(spec.data_id, payload) == payload[0]:
                 return self._bad(st, Classification.OUT_OF_RANGE, now)  # counter 15, never sent (0..14)
             return self._bad(st, Classification.WRONG_CRC, now)
@@ -722,10 +754,8 @@ class Receiver:
             values = spec.decode(payload)
         except Exception:
             return self._bad(st, Classification.WRONG_LENGTH, now)
-        for sig, (lo, hi) in spec.ranges.items():
-            v = values[sig]
-            if not (lo <= v <= hi):
-                return self._bad(st, Classification.OUT_OF_RANGE, now)
+        if not st.in_range(values):
+            return self._bad(st, Classification.OUT_OF_RANGE, now)
         result = Classification.OK
         if spec.counter_signal is not None:
             counter = int(values[spec.counter_signal])
@@ -734,13 +764,10 @@ class Receiver:
                 delta = (counter - last) % COUNTER_MODULO
                 if delta == 0:
                     return self._bad(st, Classification.REPEATED, now)
-                ok_step = 1 <= delta <= self.policy.max_lost + 1
+                max_step = self._max_step
+                ok_step = 1 <= delta <= max_step
                 cand = st.candidate
-                if (
-                    not ok_step
-                    and cand is not None
-                    and 1 <= (counter - cand) % COUNTER_MODULO <= self.policy.max_lost + 1
-                ):
+                if not ok_step and cand is not None and 1 <= (counter - cand) % COUNTER_MODULO <= max_step:
                     # the out-of-sequence frame before this one was the sender's real sequence after a
                     # gap (burst loss): follow it
                     ok_step, delta = True, 2
@@ -759,7 +786,7 @@ class Receiver:
         st.bad_in_row = 0
         good = st.good_times
         good.append(t_frame)
-        if not st.valid and len(good) == good.maxlen and t_frame - good[0] <= spec.timeout + 1e-9:
+        if not st.valid and len(good) == good.maxlen and t_frame - good[0] <= st.timeout + 1e-9:
             st.valid = True
         return result
 
@@ -787,7 +814,7 @@ class Receiver:
         """Apply receive timeouts at ``now``: a message without an accepted frame for its timeout turns
         invalid."""
         for st in self.rx.values():
-            if st.valid and now - st.last_ok_time > st.spec.timeout + 1e-9:
+            if st.valid and now - st.last_ok_time > st.timeout + 1e-9:
                 st.valid = False
 
 
