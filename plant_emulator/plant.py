@@ -205,6 +205,20 @@ class Plant:
         base = m.driveline.road_load_torque(wt0)
         weight_term = m.driveline.road_load_torque(wt0, grade=1.0) - base
         self.grade = (self._op.turbine_torque - base) / weight_term
+        # held over the run, what each step's right-hand side is built from
+        self._inv_j_vehicle = 1.0 / self.j_vehicle
+        self._i_stator = m.converter.i_stator
+        weight = dl.vehicle_mass * dl.gravity
+        ratio = dl.overall_ratio
+        self._weight = weight
+        self._road_fixed = (
+            weight * dl.rolling_coeff,
+            0.5 * dl.air_density * dl.drag_area,
+            dl.wheel_radius,
+            ratio,
+            ratio * dl.driveline_efficiency,
+        )
+        """The road-load constants of :meth:`TorqueConverter.rates_kernel` but the grade's."""
         self.reset()
 
     def level_size(self) -> dict[str, float]:
@@ -259,36 +273,28 @@ class Plant:
         """
         pressure = self.hydraulics.step(pressure_command, dt) * inputs.hydraulic_gain
         request = self.driver.step(self.omega_v, dt) if engine_mean_torque is None else engine_mean_torque
-        mean = self.engine.governed(request + inputs.engine_torque_delta, self.state.omega_p)
+        st = self.state
+        mean = self.engine.governed(request + inputs.engine_torque_delta, st.omega_p)
         self.engine_mean = mean
         d = self.disturbance.step(dt)
         tc = self.converter
         tc.inputs = inputs
         n = tc.substeps(pressure, dt)
         h = dt / n
-        st = self.state
-        road = self.config.model.driveline.road_load_torque
         grade = self.grade + inputs.grade_delta
         k_s, c_s = self.k_shaft, self.c_shaft
-        inv_jv = 1.0 / self.j_vehicle
+        inv_jv = self._inv_j_vehicle
         t_dp = self.j_pump * d[0] - inputs.pump_load
         t_dt = self.j_turbine * d[1] + self.j_vehicle * d[1] + inputs.output_torque
-        t_ds = self.config.model.converter.i_stator * d[2]
-        if self.fused:
-            dl = self.config.model.driveline
-            weight = dl.vehicle_mass * dl.gravity
-            ratio = dl.overall_ratio
-            road_constants = (
-                weight * dl.rolling_coeff,
-                0.5 * dl.air_density * dl.drag_area,
-                weight * grade,
-                dl.wheel_radius,
-                ratio,
-                ratio * dl.driveline_efficiency,
-            )
+        t_ds = self._i_stator * d[2]
+        fused = self.fused
+        if fused:
+            w_roll, c_aero, r_wheel, ratio, ratio_eff = self._road_fixed
+            road_constants = (w_roll, c_aero, self._weight * grade, r_wheel, ratio, ratio_eff)
             f = tc.rates_kernel(pressure, t_dp, t_ds, k_s, c_s, road_constants, t_dt, inv_jv)
         else:
             deriv = tc.derivatives
+            road = self.config.model.driveline.road_load_torque
 
             def f(
                 x: tuple[float, float, float, float, float, float], t_engine: float
@@ -307,17 +313,18 @@ class Plant:
             def torque(angle: float, mean: float) -> float:
                 return engine.torque(angle, mean, misfire)
 
+        pump_edges, turbine_edges = self.pump_sensor.advance, self.turbine_sensor.advance
         t_engine = 0.0
-        x = (st.omega_p, st.omega_t, st.omega_s, st.q, self.twist, self.omega_v)
-        x0, x1, x2, x3, x4, x5 = x
+        x0, x1, x2, x3, x4, x5 = st.omega_p, st.omega_t, st.omega_s, st.q, self.twist, self.omega_v
+        hh = 0.5 * h
+        h6 = h / 6.0
         for _ in range(n):
             wp0, wt0 = x0, x1
             # crank torque at the RK4 stage angles: the 40-50 Hz firing pulse is resolved within the step
-            th = self.theta_p
-            te0 = torque(th, mean)
-            te_half = torque(th + 0.5 * h * wp0, mean)
-            t_engine = torque(th + h * wp0, mean)
-            hh = 0.5 * h
+            th_p0, th_t0 = self.theta_p, self.theta_t
+            te0 = torque(th_p0, mean)
+            te_half = torque(th_p0 + hh * wp0, mean)
+            t_engine = torque(th_p0 + h * wp0, mean)
             # classical RK4, the state and the stages as plain floats
             a0, a1, a2, a3, a4, a5 = f((x0, x1, x2, x3, x4, x5), te0)
             b0, b1, b2, b3, b4, b5 = f(
@@ -329,7 +336,6 @@ class Plant:
             d0, d1, d2, d3, d4, d5 = f(
                 (x0 + h * c0, x1 + h * c1, x2 + h * c2, x3 + h * c3, x4 + h * c4, x5 + h * c5), t_engine
             )
-            h6 = h / 6.0
             ws_new = x2 + h6 * (a2 + 2.0 * b2 + 2.0 * c2 + d2)
             q_new = x3 + h6 * (a3 + 2.0 * b3 + 2.0 * c3 + d3)
             x0 = x0 + h6 * (a0 + 2.0 * b0 + 2.0 * c0 + d0)
@@ -339,39 +345,40 @@ class Plant:
             x4 = x4 + h6 * (a4 + 2.0 * b4 + 2.0 * c4 + d4)
             x5 = x5 + h6 * (a5 + 2.0 * b5 + 2.0 * c5 + d5)
             t0 = self.time
-            self.time = t0 + h
-            th_p0, th_t0 = self.theta_p, self.theta_t
-            self.theta_p += 0.5 * h * (wp0 + x0)
-            self.theta_t += 0.5 * h * (wt0 + x1)
-            self.pump_sensor.advance(t0, th_p0, wp0, self.time, self.theta_p, x0)
-            self.turbine_sensor.advance(t0, th_t0, wt0, self.time, self.theta_t, x1)
+            t1 = self.time = t0 + h
+            th_p1 = self.theta_p = th_p0 + hh * (wp0 + x0)
+            th_t1 = self.theta_t = th_t0 + hh * (wt0 + x1)
+            pump_edges(t0, th_p0, wp0, t1, th_p1, x0)
+            turbine_edges(t0, th_t0, wt0, t1, th_t1, x1)
         x = (x0, x1, x2, x3, x4, x5)
         fin = math.isfinite
         if not (fin(x0) and fin(x1) and fin(x2) and fin(x3) and fin(x4) and fin(x5)):
             raise PlantDivergedError(f"the plant model diverged at t = {self.time:.3f} s (state {x})")
         st.omega_p, st.omega_t, st.omega_s, st.q, self.twist, self.omega_v = x
-        self._shaft_torque = k_s * self.twist + c_s * (st.omega_t - self.omega_v)
-        dx = tc.derivatives(
-            (st.omega_p, st.omega_t, st.omega_s, st.q), t_engine + t_dp, self._shaft_torque, pressure, t_ds
-        )
-        out = tc.last
+        # the truth: the right-hand side at the step's end state, with the clutch torque and the stator
+        if fused:
+            dwp, dwt, _, _, _, _, clutch_torque, stator_held = f(x, t_engine, True)
+        else:
+            shaft = k_s * x4 + c_s * (x1 - x5)
+            dwp, dwt, _, _ = tc.derivatives((x0, x1, x2, x3), t_engine + t_dp, shaft, pressure, t_ds)
+            clutch_torque, stator_held = tc.last.clutch_torque, tc.last.stator_held
         tr = self.truth
-        tr.time = self.time
-        tr.omega_p, tr.omega_t, tr.omega_s, tr.flow = st.omega_p, st.omega_t, st.omega_s, st.q
-        tr.clutch_torque = out.clutch_torque
+        t1 = tr.time = self.time
+        tr.omega_p, tr.omega_t, tr.omega_s, tr.flow = x0, x1, x2, x3
+        tr.clutch_torque = clutch_torque
         tr.clutch_pressure = pressure
         tr.engine_torque = t_engine
         tr.engine_mean_torque = mean
-        tr.stator_held = out.stator_held
-        tr.slip_disturbance = self._slip_disturbance(dx, out.clutch_torque)
-        tr.measured_pump = self.pump_sensor.sample(self.time)
-        tr.measured_turbine = self.turbine_sensor.sample(self.time)
+        tr.stator_held = stator_held
+        tr.slip_disturbance = self._slip_disturbance(dwp - dwt, clutch_torque)
+        tr.measured_pump = self.pump_sensor.sample(t1)
+        tr.measured_turbine = self.turbine_sensor.sample(t1)
         return tr
 
-    def _slip_disturbance(self, dx: tuple[float, float, float, float], clutch_torque: float) -> float:
-        """True slip acceleration (``dx``, the derivatives at the step's end state) minus the nominal linear
-        prediction, as clutch-torque equivalent (N·m)."""
+    def _slip_disturbance(self, slip_acceleration: float, clutch_torque: float) -> float:
+        """True slip acceleration (``w_p' - w_t'`` at the step's end state, rad/s^2) minus the nominal
+        linear prediction, as clutch-torque equivalent (N·m)."""
         st = self.state
         c0, c1, c2, e01 = self._nom_slip_row
         nominal = c0 * st.omega_p + c1 * st.omega_t + c2 * st.omega_s + e01 - self._nom_k * clutch_torque
-        return (dx[0] - dx[1] - nominal) / self._nom_k
+        return (slip_acceleration - nominal) / self._nom_k

@@ -210,7 +210,9 @@ class TorqueConverter:
         """The plant's right-hand side for one step, fused into one plain-float function.
 
         Returns ``rates(x, t_engine) -> (w_p', w_t', w_s', Q', phi', w_v')`` for the state ``x = (w_p,
-        w_t, w_s, Q, phi, w_v)`` (rad/s, m^3/s, shaft twist rad, vehicle speed as turbine speed rad/s):
+        w_t, w_s, Q, phi, w_v)`` (rad/s, m^3/s, shaft twist rad, vehicle speed as turbine speed rad/s);
+        ``rates(x, t_engine, True)`` appends the clutch torque (N·m) and whether the one-way clutch holds
+        the stator, what :attr:`last` reports after :meth:`derivatives` (the plant's truth at a step's end):
         :meth:`derivatives` (with ``keep=False``) of the converter, (2.1)-(2.4) with Hrovat's pressure
         loss via :class:`~tcc_shared.physics.converter.FluidModel`, the clutch (2.5), the mass matrix of (2.6)-(2.9)
         with the one-way clutch and the flow pinned at zero, composed with the driveline the plant adds
@@ -243,9 +245,7 @@ class TorqueConverter:
         tanh = math.tanh
         rpm = RPM_PER_RAD_S
 
-        def rates(
-            x: tuple[float, float, float, float, float, float], t_engine: float
-        ) -> tuple[float, float, float, float, float, float]:
+        def rates(x: tuple[float, float, float, float, float, float], t_engine: float, outputs: bool = False) -> Any:
             wp, wt, ws, q, phi, wv = x
             shaft = shaft_stiffness * phi + shaft_damping * (wt - wv)
             # fluid torques and flow equation, (2.1)-(2.4) (FluidModel.fluid_torques)
@@ -291,13 +291,18 @@ class TorqueConverter:
                 dwt = f10 * fp + f11 * ft + f12 * tau_s + f13 * f_q
                 dws = f20 * fp + f21 * ft + f22 * tau_s + f23 * f_q
                 dq = f30 * fp + f31 * ft + f32 * tau_s + f33 * f_q
-            if q <= 0.0 and dq < 0.0:  # the flow pinned at zero (derivatives)
+            pinned = q <= 0.0 and dq < 0.0
+            if pinned:  # the flow pinned at zero (derivatives)
                 dwp, dwt, dq = fp / j_pump, ft / j_turbine, 0.0
                 dws = 0.0 if ws <= 0.0 and tau_s <= 0.0 else tau_s / i_stator
             # driveline: road load at the turbine shaft (DrivelineParams.road_load_torque)
             vv = wv * r_wheel / ratio
             road_load = (w_roll + c_aero * vv * abs(vv) + w_grade) * r_wheel / ratio_eff
-            return (dwp, dwt, dws, dq, wt - wv, (shaft - road_load - t_vehicle) * inv_j_vehicle)
+            dwv = (shaft - road_load - t_vehicle) * inv_j_vehicle
+            if outputs:
+                held = (ws <= 0.0 and tau_s <= 0.0) if pinned else not free
+                return (dwp, dwt, dws, dq, wt - wv, dwv, t_c, held)
+            return (dwp, dwt, dws, dq, wt - wv, dwv)
 
         return rates
 
