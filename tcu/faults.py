@@ -25,6 +25,25 @@ class Fault(enum.IntFlag):
     OUTPUT_SATURATED = 128
     """The output stage clamped the last command."""
 
+    # ``|`` and ``&`` of two flags, the 1 ms loop's commonest operations: the same members enum.Flag returns,
+    # from the table of every combination instead of its per-call class lookup
+    def __or__(self, other: object) -> "Fault":
+        if type(other) is Fault:
+            return _COMBINATIONS[self._value_ | other._value_]
+        return enum.IntFlag.__or__(self, other)  # type: ignore[operator]
+
+    def __and__(self, other: object) -> "Fault":
+        if type(other) is Fault:
+            return _COMBINATIONS[self._value_ & other._value_]
+        return enum.IntFlag.__and__(self, other)  # type: ignore[operator]
+
+    __ror__ = __or__
+    __rand__ = __and__
+
+
+_COMBINATIONS: tuple[Fault, ...] = tuple(Fault(v) for v in range(1 << len(Fault)))
+"""Every combination of the flags, by value (``Fault(v)``: the members enum.Flag itself returns)."""
+
 
 FAILSAFE_CAUSES = Fault.SENSOR_INVALID | Fault.CONTROLLER_NONFINITE | Fault.BUS_ERROR | Fault.IMPLAUSIBLE_SENSOR
 

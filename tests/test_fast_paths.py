@@ -97,3 +97,21 @@ def test_kernel_outputs_equal_the_converters_last_evaluation(
     assert _bits(full[:4]) == _bits(dx)
     assert _bits(full[6:7]) == _bits([tc.last.clutch_torque])
     assert full[7] is tc.last.stator_held
+
+
+# -- TCU fault flags ---------------------------------------------------------------------------------
+
+
+def test_fault_or_and_and_are_enum_flags_own_members():
+    """``|`` and ``&`` of every pair of fault combinations: the very members :class:`enum.Flag` returns,
+    and with plain ints as enum.IntFlag does."""
+    import enum
+
+    from tcu.faults import Fault
+
+    for a in range(1 << len(Fault)):
+        for b in range(1 << len(Fault)):
+            fa, fb = Fault(a), Fault(b)
+            assert fa | fb is enum.Flag.__or__(fa, fb)
+            assert fa & fb is enum.Flag.__and__(fa, fb)
+        assert repr(fa | 3) == repr(enum.IntFlag.__or__(fa, 3)) and repr(3 & fa) == repr(enum.IntFlag.__and__(fa, 3))
