@@ -9,6 +9,8 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from dataclasses import dataclass, field
+from operator import itemgetter
+from typing import Any
 
 import can
 import numpy as np
@@ -75,6 +77,14 @@ class Recorder:
             "TCU_STATUS": (("EstDisturbance", "est_disturbance_nm"),),
         }
         self._by_id = {self._ids[n]: m for n, m in self._map.items() if n in self._ids}
+        # per ID with a packed layout: (read the mapped signals as a tuple, payload length, their columns)
+        self._readers: dict[int, tuple[Any, int, tuple[str, ...]]] = {}
+        for fid, mapping in self._by_id.items():
+            layout = self._decoders[fid].layout
+            if layout is not None:
+                names = [sig for sig, _ in mapping]
+                self._readers[fid] = (layout.reader(names), layout.length, tuple(col for _, col in mapping))
+        self._row = itemgetter(*COLUMNS)
         self._min_spacing = 0.0
         self._last_kept = -float("inf")
         self._latest["_sim_ms"] = float("nan")
@@ -95,15 +105,28 @@ class Recorder:
         mapping = self._by_id.get(fid)
         if mapping is None:
             return False
-        try:
-            values = self._decoders[fid].decode(msg.data)
-        except Exception:
-            return False
         latest = self._latest
-        for sig, col in mapping:
-            v = values.get(sig)
-            if isinstance(v, (int, float)):
+        reader = self._readers.get(fid)
+        if reader is not None:  # the generated reader: every mapped signal, a number
+            read, length, columns = reader
+            data = msg.data
+            if len(data) != length:
+                return False
+            try:
+                values_read = read(data)
+            except Exception:
+                return False
+            for col, v in zip(columns, values_read, strict=True):
                 latest[col] = float(v)
+        else:
+            try:
+                values = self._decoders[fid].decode(msg.data)
+            except Exception:
+                return False
+            for sig, col in mapping:
+                v = values.get(sig)
+                if isinstance(v, (int, float)):
+                    latest[col] = float(v)
         if fid == self._truth_id:
             self.has_truth = True
         if fid == self._truth_id or (fid == self._sensor_id and not self.has_truth):
@@ -126,7 +149,7 @@ class Recorder:
                 latest["pump_rpm"] = latest["meas_pump_rpm"]
                 latest["turbine_rpm"] = latest["meas_turbine_rpm"]
             if self.keep_rows and t - self._last_kept >= self._min_spacing:
-                self.rows.append(tuple(latest[c] for c in COLUMNS))
+                self.rows.append(self._row(latest))
                 self._last_kept = t
                 if self.max_rows and len(self.rows) >= self.max_rows:
                     self.rows = self.rows[::2]

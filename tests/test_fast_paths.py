@@ -115,3 +115,50 @@ def test_fault_or_and_and_are_enum_flags_own_members():
             assert fa | fb is enum.Flag.__or__(fa, fb)
             assert fa & fb is enum.Flag.__and__(fa, fb)
         assert repr(fa | 3) == repr(enum.IntFlag.__or__(fa, 3)) and repr(3 & fa) == repr(enum.IntFlag.__and__(fa, 3))
+
+
+# -- recorder ----------------------------------------------------------------------------------------
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.data())
+def test_generated_reader_equals_unpack(contract, data):
+    """``PackedLayout.reader(names)`` on any payload: the values (and their types) that ``unpack`` gives
+    for those signals, in the order asked."""
+    spec = data.draw(st.sampled_from(sorted(contract.by_name.values(), key=lambda s: s.name)))
+    layout = spec.layout
+    names = [f[0] for f in layout.fields]
+    chosen = data.draw(st.lists(st.sampled_from(names), unique=True)) if names else []
+    payload = data.draw(st.binary(min_size=spec.length, max_size=spec.length))
+    full = layout.unpack(payload)
+    got = layout.reader(chosen)(payload)
+    assert got == tuple(full[n] for n in chosen)
+    assert [type(v) for v in got] == [type(full[n]) for n in chosen]
+
+
+def test_recorder_rows_equal_a_field_walking_decode(contract, tmp_path):
+    """A closed-loop run's frames through the recorder, and through its general path with cantools
+    decoding every frame (the recorder's code before its generated readers): the same rows."""
+    from tcc_tools.recorder import Recorder
+    from tcc_tools.runner import RunSpec, run_closed_loop
+    from tcc_tools.trace import read_log
+
+    log = tmp_path / "run.log"
+    run_closed_loop(RunSpec(controller="pi", level_pct=25.0, duration=1.5), trace=log)
+    general = Recorder(contract)
+    general._readers = {}
+    general._decoders = {fid: _CantoolsSpec(spec) for fid, spec in general._decoders.items()}
+    fast = Recorder(contract)
+    for msg in read_log(log):
+        assert general.feed(msg) == fast.feed(msg)
+    assert [_bits(r) for r in general.rows] == [_bits(r) for r in fast.rows] and len(fast.rows) == 1500
+
+
+class _CantoolsSpec:
+    """A message spec whose decode is cantools'."""
+
+    def __init__(self, spec):
+        self.spec = spec
+
+    def decode(self, data):
+        return self.spec.message.decode(bytes(data), decode_choices=False, scaling=True)

@@ -149,6 +149,12 @@ class PackedLayout:
             fields.append((sig.name, sig.start, (1 << sig.length) - 1, sign, sig.conversion))
         return cls(tuple(fields), message.length)
 
+    def reader(self, names: Iterable[str]) -> Any:
+        """``read(data) -> tuple``: the physical values of the signals ``names`` (in that order) from a
+        payload of exactly ``length`` bytes, the same expressions as :attr:`unpack` for only those fields
+        (for a consumer that wants a few signals of a frame, such as the recorder)."""
+        return _generate_reader(self.fields, tuple(names))
+
     def encode(self, values: dict[str, float]) -> bytes:
         """Physical values -> payload; ValueError when a raw value does not fit its bits (as cantools)."""
         word = 0
@@ -242,6 +248,25 @@ def _generate(fields: tuple[tuple[str, int, int, int, Any], ...], length: int) -
         items.append(f"_n{i}: {scaled}")
     dec.append("    return {" + ", ".join(items) + "}")
     return _compile(enc, ns, "pack"), _compile(dec, ns, "unpack")
+
+
+def _generate_reader(fields: tuple[tuple[str, int, int, int, Any], ...], names: tuple[str, ...]) -> Any:
+    """``read(data) -> tuple`` of the physical values of ``names``: :func:`_generate`'s unpack for those
+    fields only, compiled once."""
+    ns: dict[str, Any] = {}
+    index = {f[0]: i for i, f in enumerate(fields)}
+    lines = ["def read(data):", "    word = int.from_bytes(data, 'little')"]
+    items = []
+    for name in names:
+        i = index[name]
+        _name, start, mask, sign, conv = fields[i]
+        _, scaled = _raw_lines(i, conv, ns)
+        lines.append(f"    r{i} = (word >> {start}) & {mask}")
+        if sign:
+            lines += [f"    if r{i} & {sign}:", f"        r{i} -= {mask + 1}"]
+        items.append(scaled)
+    lines.append("    return (" + "".join(f"{x}, " for x in items) + ")")
+    return _compile(lines, ns, "read")
 
 
 def _generate_build(spec: MessageSpec, tx: Transmitter) -> Any:
