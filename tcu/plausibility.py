@@ -308,22 +308,32 @@ class FreezeMonitor:
         # nor without the engine torque, one of its two inputs
         predict = steps > 0 and slip >= 0.0 and math.isfinite(engine_torque)
         friction = math.tanh(slip / self.alpha) if math.isfinite(slip) else 0.0
+        gain, kiss = self.gain, self.kiss
         torques = []
-        for _ in range(steps):
-            self._commands.append(pressure)
-            self.pressure += (self._commands[0] - self.pressure) * self._lag_a
-            torques.append(self.gain * max(self.pressure - self.kiss, 0.0) * friction)
-        torque = torques[-1] if torques else self.gain * max(self.pressure - self.kiss, 0.0) * friction
-        frozen = [False, False]
-        (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = self._ad
-        b, g = self._b, self._g
-        for i, v in enumerate((pump_rpm, turbine_rpm)):
-            if not predict or v != self.value[i]:
-                self.value[i], self.since[i] = v, now
+        if steps:
+            commands, lag_a = self._commands, self._lag_a
+            p = self.pressure
+            for _ in range(steps):
+                commands.append(pressure)
+                p += (commands[0] - p) * lag_a
+                above = p - kiss
+                torques.append(gain * (0.0 if above < 0.0 else above) * friction)  # max(above, 0.0)
+            self.pressure = p
+            torque = torques[-1]
+        else:
+            above = self.pressure - kiss
+            torque = gain * (0.0 if above < 0.0 else above) * friction
+        value, since, moving_since = self.value, self.since, self.moving_since
+        frozen_p = frozen_t = False
+        for i, v in ((0, pump_rpm), (1, turbine_rpm)):
+            if not predict or v != value[i]:
+                value[i], since[i] = v, now
                 self.dx[i] = (0.0, 0.0, 0.0)
                 self._ref[i] = (torque, engine_torque)
-                self.moving_since[i] = math.nan
+                moving_since[i] = math.nan
                 continue
+            (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = self._ad
+            b, g = self._b, self._g
             u0, te0 = self._ref[i]
             dte = engine_torque - te0
             x0, x1, x2 = self.dx[i]
@@ -336,12 +346,16 @@ class FreezeMonitor:
                 )
             self.dx[i] = (x0, x1, x2)
             move = abs((x0, x1)[i])
-            if move >= STEP and not self.moving_since[i] <= now:
-                self.moving_since[i] = now
-            t = now - self.moving_since[i]
-            frozen[i] = (
+            if move >= STEP and not moving_since[i] <= now:
+                moving_since[i] = now
+            t = now - moving_since[i]
+            frozen = (
                 v > self.min_rpm
-                and now - self.since[i] >= self.min_hold - 1e-9
+                and now - since[i] >= self.min_hold - 1e-9
                 and move >= self.moved + self._growth[i] * t * t
             )
-        return frozen[0], frozen[1]
+            if i == 0:
+                frozen_p = frozen
+            else:
+                frozen_t = frozen
+        return frozen_p, frozen_t
