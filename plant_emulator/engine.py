@@ -58,6 +58,11 @@ class Engine:
         self.params = params
         self._seed = seed
         self._firings = params.cylinders / 2.0
+        self._gas_pulse_ratio, self._pulse_offset, self._cov = (
+            params.gas_pulse_ratio,
+            params.pulse_offset,
+            params.cycle_cov,
+        )
         self.reset()
 
     def reset(self) -> None:
@@ -86,13 +91,13 @@ class Engine:
         cycle-to-cycle draw is made for every event, misfiring or not, so the random stream does not
         depend on ``N``.
         """
-        p = self.params
         phase = self._firings * crank_angle
         event = math.floor(phase / TWO_PI)
         if event != self._event:
             self._event = event
-            self._gain = 1.0 + p.cycle_cov * float(self._rng.standard_normal())
+            self._gain = 1.0 + self._cov * float(self._rng.standard_normal())
         if misfire_every > 0 and event % misfire_every == misfire_every - 1:
-            return min(mean_torque, 0.0) + p.pulse_offset * self._gain * math.cos(phase)
-        amplitude = (p.gas_pulse_ratio * max(mean_torque, 0.0) + p.pulse_offset) * self._gain
+            return min(mean_torque, 0.0) + self._pulse_offset * self._gain * math.cos(phase)
+        combustion = 0.0 if mean_torque < 0.0 else mean_torque  # max(mean_torque, 0.0)
+        amplitude = (self._gas_pulse_ratio * combustion + self._pulse_offset) * self._gain
         return mean_torque + amplitude * math.cos(phase)

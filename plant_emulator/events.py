@@ -314,6 +314,10 @@ class Disturbances:
     _inputs: PlantInputs = field(default_factory=PlantInputs, init=False)
     _lagged: float = field(default=math.nan, init=False)
     _last_t: float = field(default=math.nan, init=False)
+    _lag_dt: float = field(default=math.nan, init=False)
+    _lag_of: float = field(default=math.nan, init=False)
+    _lag_a: float = field(default=0.0, init=False)
+    """The lag's coefficient ``exp(-dt / ecm_lag)``, kept for the ``dt`` and ``ecm_lag`` it was computed for."""
     _history: deque[tuple[float, float]] = field(default_factory=deque, init=False)
     _frozen: float = field(default=math.nan, init=False)
 
@@ -372,7 +376,10 @@ class Disturbances:
         if self._lagged != self._lagged or self.ecm_lag <= 0.0:
             self._lagged = mean_torque
         else:
-            a = math.exp(-dt / self.ecm_lag)
+            if dt != self._lag_dt or self.ecm_lag != self._lag_of:  # computed again only when they change
+                self._lag_a = math.exp(-dt / self.ecm_lag)
+                self._lag_dt, self._lag_of = dt, self.ecm_lag
+            a = self._lag_a
             self._lagged = a * self._lagged + (1.0 - a) * mean_torque
         value = self._lagged * (1.0 + self.torque_error_pct / 100.0)
         if not self._signal_events:

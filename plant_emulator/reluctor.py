@@ -142,17 +142,20 @@ class ReluctorSensor:
             return  # a diverged shaft: no edges (the plant reports the divergence)
         resolution = p.timer_resolution
         n_edges = len(edges)
+        sqrt, floor = math.sqrt, math.floor
+        constant_speed = abs(acc) < 1e-9 or omega0 <= 0.0
         while target <= theta1:
             dtheta = target - theta0
-            if abs(acc) < 1e-9 or omega0 <= 0.0:
+            if constant_speed:
                 tau = dtheta / max(omega0, 1e-9) if omega0 > 0.0 else h * dtheta / max(theta1 - theta0, 1e-12)
             else:
                 disc = omega0 * omega0 + 2.0 * acc * dtheta
-                tau = (-omega0 + math.sqrt(max(disc, 0.0))) / acc
-            tau = min(max(tau, 0.0), h)
+                tau = (-omega0 + sqrt(0.0 if disc < 0.0 else disc)) / acc  # max(disc, 0.0)
+            tau = 0.0 if tau < 0.0 else tau  # min(max(tau, 0.0), h)
+            tau = h if h < tau else tau
             t_edge = t0 + tau
             if resolution > 0.0:
-                t_edge = math.floor(t_edge / resolution) * resolution
+                t_edge = floor(t_edge / resolution) * resolution
             pitches = self._pitches[idx] if p.handle_gap else 1
             if self.open_circuit or idx in self.missing_teeth:
                 self.edges_suppressed += 1
@@ -178,7 +181,7 @@ class ReluctorSensor:
         self.edges_seen += 1
         n = len(times)
         if n >= 2:
-            span = times[-1] - times[0]
+            span = t_edge - times[0]  # times[-1] - times[0]
             # the angles since the oldest edge; one period (two edges) is the angle itself
             angle = angles[1] if n == 2 else sum(islice(angles, 1, None))
             if span > 0.0:
