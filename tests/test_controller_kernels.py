@@ -163,11 +163,12 @@ class _RefAdaptation:
                 f.y = math.nan
             return self.calibration
         f_te, f_tp, f_wp, f_p = self._filters
-        wp_prev = f_wp.y
+        wp_prev, te_prev = f_wp.y, f_te.y
         te = f_te.step(engine_torque, dt)
         tp = f_tp.step(self.map.pump_torque(omega_p, omega_t), dt)
         wp = f_wp.step(omega_p, dt)
         p = f_p.step(pressure, dt)
+        self._since_move = 0.0 if abs(te - te_prev) >= self.slope_move_rate * dt else self._since_move + dt
         if not learn or wp_prev != wp_prev or p <= self.nominal.kiss_pa:
             return self.calibration
         torque = te - tp - self.j_pump * (wp - wp_prev) / dt

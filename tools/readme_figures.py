@@ -80,7 +80,7 @@ def _with_adaptation(learn: bool) -> type:
 def tipin_weak_clutch() -> None:
     """The tip-in on a 30 %-weak clutch: on the first drive (the slope is not identifiable in a held slip,
     only the level is learned before the event), from the calibration a previous drive with a tip-in and a
-    tip-out stored, and without adaptation."""
+    tip-out stored, and without adaptation; and the same tip-in over 0.8 s from the stored calibration."""
     import tcc_tools.runner as runner
 
     print("## tip-in 30 N m / 0.2 s at 4 s, clutch 30 % weak from t = 0 (hold, seed 0): 5 Hz LP peak, RPM")
@@ -96,6 +96,8 @@ def tipin_weak_clutch() -> None:
         cal = stored.calibration
         first = run_closed_loop(RunSpec(controller=c, scenario="hold", disturbances=events)).metrics
         after = run_closed_loop(RunSpec(controller=c, scenario="hold", disturbances=events, calibration=cal)).metrics
+        slow = (weak, "tipin:rise=0.8")
+        ramp = run_closed_loop(RunSpec(controller=c, scenario="hold", disturbances=slow, calibration=cal)).metrics
         runner.TcuCore = _with_adaptation(False)  # type: ignore[misc]
         try:
             off = run_closed_loop(RunSpec(controller=c, scenario="hold", disturbances=events)).metrics
@@ -104,7 +106,8 @@ def tipin_weak_clutch() -> None:
         print(
             f"{c:6s} first drive {first['event_peak_dev_lp_rpm']:.1f}, from the stored calibration "
             f"{after['event_peak_dev_lp_rpm']:.1f} (gain {100 * (cal.torque_per_pa / NOMINAL_GAIN - 1):+.0f} %, "
-            f"kiss {cal.kiss_pa / 1e3:.1f} kPa), without adaptation {off['event_peak_dev_lp_rpm']:.1f}"
+            f"kiss {cal.kiss_pa / 1e3:.1f} kPa), without adaptation {off['event_peak_dev_lp_rpm']:.1f}; "
+            f"over 0.8 s from the stored calibration {ramp['event_peak_dev_lp_rpm']:.1f}"
         )
 
 
