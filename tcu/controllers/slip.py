@@ -260,7 +260,8 @@ class SlipController:
     bumpless_calibration: bool = True
     """Hand a learned level to the loop at the next reset (see above); False: at once."""
     handover_torque: float = 0.0
-    """``b``, N·m: the learned line's torque at the commanded pressure less the core's line's."""
+    """``b``, N·m: the level learned since the last reset, not yet handed to the core -- the sum of each
+    update's change of the line's torque at the adaptation's operating pressure."""
 
     _applied: float = 0.0
     _limit: int = 0
@@ -384,8 +385,8 @@ class SlipController:
                 cal = self.adaptation.step(omega_p, omega_t, engine_torque, applied, dt, ok)
                 if cal.updates and ok:
                     stage = self.stage
-                    if self.bumpless_calibration:  # the level's change: the lines compared at the pivot
-                        p = self.adaptation.operating_pressure
+                    p = self.adaptation.operating_pressure
+                    if self.bumpless_calibration and p == p:  # the level's change: the lines at the pivot
                         old = stage.torque_per_pa * (p - stage.p_stroke)
                         self.handover_torque += cal.torque_per_pa * (p - cal.kiss_pa) - old
                     stage.calibrate(cal.torque_per_pa, cal.kiss_pa)
