@@ -81,8 +81,8 @@ def test_an_unknown_load_moves_the_level_not_the_slope():
 @pytest.mark.parametrize("event", ["misfire", "accessory"])
 def test_closed_loop_an_unreported_load_the_driver_answers_does_not_move_the_slope(event):
     """Misfire or A/C load on the nominal plant: the driver holding the speed raises the engine torque in
-    step with the lost torque, so ENGINE_TORQUE is no instrument there.  The slope stays within 5 % of
-    the nominal (without the pedal-move gate it learned +60 % and +29 %)."""
+    step with the lost torque, so ENGINE_TORQUE is no instrument there: the slope stays within 5 % of
+    the nominal."""
     from tcc_tools.runner import RunSpec, run_closed_loop
 
     res = run_closed_loop(RunSpec(scenario="hold", duration=7.0, disturbances=(event,)), keep_nodes=True)
@@ -250,9 +250,9 @@ def test_a_slope_update_acts_at_once_and_hands_nothing_over_at_its_pivot():
 
 
 def test_closed_loop_the_learned_level_leaves_no_steady_error_on_the_kfactor_plant(monkeypatch):
-    """On the K-factor plant the TCU's map is off, and the level learns about 26 N·m in the first second
-    of slip.  Applied at once that is a ramp inside the loop: the PI's mean slip error from 2 s after
-    SLIP entry is then several RPM; handed over at the next engagement it stays within 1 RPM."""
+    """On the K-factor plant the TCU's map is off, so the level has much to learn in the first second of
+    slip.  Applied at once, its convergence is a ramp inside the loop and leaves the PI a mean slip error
+    of more than 2 RPM from 2 s after SLIP entry; handed over at the next engagement, less than 1 RPM."""
     import functools
 
     import tcc_tools.runner as runner

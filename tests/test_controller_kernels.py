@@ -4,7 +4,7 @@
 Tolerance.  The kernels sum left to right; numpy's ``@`` goes through BLAS, whose kernels reorder and fuse
 (FMA) the same sums, so the two agree to rounding, not bit for bit.  Both observers are contracting, so
 the rounding does not accumulate: fed the same inputs for 20 s of 1 ms steps, the outputs stay within a
-relative 1e-9 (measured: <= 3e-12).  Over CAN the pressure command is quantised, so a closed-loop run
+relative 1e-9 (BENCHMARKS.md).  Over CAN the pressure command is quantised, so a closed-loop run
 gives the same frames unless a value lands within rounding of a quantisation step: the seeded runs below
 are required to give the same metrics within a relative 1e-6.
 """

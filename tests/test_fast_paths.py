@@ -1,5 +1,6 @@
 """The speed-ups of the lockstep loop against the straightforward code they replace, number for number
-(the pattern of ``tests/test_kernels.py``): the receiver's generated range check, ..."""
+(the pattern of ``tests/test_kernels.py``, which also holds the plant kernel's truth outputs): the
+receiver's generated range check, the fault flags' combination table, the recorder's generated readers."""
 
 import math
 import struct
@@ -40,65 +41,6 @@ def test_generated_range_check_equals_the_loop(contract, data):
     assert _generate_range_check(spec)(values) is _loop_in_range(spec, values)
 
 
-# -- plant -------------------------------------------------------------------------------------------
-
-
-def _bits(values):
-    """Exact bit patterns (0.0 and -0.0 differ, NaN equals itself)."""
-    return [struct.pack("<d", float(v)) for v in values]
-
-
-speed = st.floats(-50.0, 700.0, allow_nan=False)
-
-
-def _converter():
-    from plant_emulator.torque_converter import TorqueConverter
-    from tcc_shared.physics.params import NominalModel
-
-    m = NominalModel()
-    return TorqueConverter(m.converter, m.clutch, m.pump_side_inertia, m.converter.i_turbine + m.driveline.i_gearbox)
-
-
-@settings(max_examples=400, deadline=None)
-@given(
-    x=st.tuples(
-        speed,
-        speed,
-        st.one_of(st.just(0.0), st.floats(-5.0, 500.0)),  # the held stator (0) and both sides of it
-        st.one_of(st.just(0.0), st.floats(-0.01, 0.12)),  # the pinned flow (0) and both sides of it
-        st.floats(-0.5, 0.5),
-        speed,
-    ),
-    t_engine=st.floats(-300.0, 600.0),
-    pressure=st.one_of(st.just(0.0), st.floats(0.0, 1.5e6)),
-    t_pump=st.floats(-50.0, 50.0),
-    t_stator=st.floats(-20.0, 20.0),
-    disturbed=st.booleans(),
-    kiss=st.floats(-5e4, 5e4),
-    scale=st.floats(0.5, 1.5),
-    slope=st.floats(-0.3, 0.3),
-)
-def test_kernel_outputs_equal_the_converters_last_evaluation(
-    x, t_engine, pressure, t_pump, t_stator, disturbed, kiss, scale, slope
-):
-    """``rates(x, t_engine, True)``: the same six rates, then the clutch torque and the stator's hold that
-    :meth:`TorqueConverter.derivatives` keeps in ``last`` -- what the plant's truth reports."""
-    from plant_emulator.inputs import NO_INPUTS, PlantInputs
-
-    tc = _converter()
-    tc.inputs = PlantInputs(friction_scale=scale, friction_slope=slope, kiss_offset=kiss) if disturbed else NO_INPUTS
-    road = (1e3, 0.4, 50.0, 0.3, 3.5, 3.3)
-    k_s, c_s = 940.0, 3.1
-    rates = tc.rates_kernel(pressure, t_pump, t_stator, k_s, c_s, road, 10.0, 1.0 / 7.3)
-    full = rates(x, t_engine, True)
-    assert _bits(full[:6]) == _bits(rates(x, t_engine))
-    wp, wt, ws, q, phi, wv = x
-    dx = tc.derivatives((wp, wt, ws, q), t_engine + t_pump, k_s * phi + c_s * (wt - wv), pressure, t_stator)
-    assert _bits(full[:4]) == _bits(dx)
-    assert _bits(full[6:7]) == _bits([tc.last.clutch_torque])
-    assert full[7] is tc.last.stator_held
-
-
 # -- TCU fault flags ---------------------------------------------------------------------------------
 
 
@@ -118,6 +60,11 @@ def test_fault_or_and_and_are_enum_flags_own_members():
 
 
 # -- recorder ----------------------------------------------------------------------------------------
+
+
+def _bits(values):
+    """Exact bit patterns (0.0 and -0.0 differ, NaN equals itself)."""
+    return [struct.pack("<d", float(v)) for v in values]
 
 
 @settings(max_examples=300, deadline=None)

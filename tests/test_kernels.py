@@ -1,5 +1,6 @@
 """The fast paths against the straightforward ones, number for number: the fused plant right-hand side
-against the converter's object composition, and the codec generated from the DBC against cantools."""
+(and the truth's clutch torque and stator hold from it) against the converter's object composition,
+and the codec generated from the DBC against cantools."""
 
 import math
 import struct
@@ -89,7 +90,17 @@ def test_fused_plant_rates_equal_the_object_composition_bit_for_bit(
     tc = _converter()
     tc.inputs = PlantInputs(friction_scale=scale, friction_slope=slope, kiss_offset=kiss) if disturbed else NO_INPUTS
     args = (tc, pressure, t_pump, t_stator, 940.0, 3.1, grade, t_vehicle, 1.0 / 7.3)
-    assert _bits(_kernel_rates(*args)(x, t_engine)) == _bits(_object_rates(*args)(x, t_engine))
+    kernel = _kernel_rates(*args)
+    assert _bits(kernel(x, t_engine)) == _bits(_object_rates(*args)(x, t_engine))
+    # with the truth's outputs: the same six rates, then the clutch torque and the stator's hold that
+    # TorqueConverter.derivatives keeps in ``last``
+    full = kernel(x, t_engine, True)
+    assert _bits(full[:6]) == _bits(kernel(x, t_engine))
+    wp, wt, ws, q, phi, wv = x
+    dx = tc.derivatives((wp, wt, ws, q), t_engine + t_pump, 940.0 * phi + 3.1 * (wt - wv), pressure, t_stator)
+    assert _bits(full[:4]) == _bits(dx)
+    assert _bits(full[6:7]) == _bits([tc.last.clutch_torque])
+    assert full[7] is tc.last.stator_held
 
 
 @pytest.mark.parametrize("level", [0.0, 25.0])

@@ -92,9 +92,8 @@ def test_udsoncan_client_against_tcu_process_on_vcan0(contract, tmp_path):
                     client.tester_present()
                     state = read(client, 0x0104)
                     states.add(TccState(state).name)
-                    # FAIL_SAFE is entered only from ENGAGING or SLIP (tcu.modes): the routine engaged and a
-                    # stall of this machine tripped the safe state between two of these polls (seen once in
-                    # CI: OPEN, FAIL_SAFE, then OPEN for good once the emulator's 20 s had run out)
+                    # FAIL_SAFE is entered only from ENGAGING or SLIP (tcu.modes): the routine engaged, and a
+                    # stall of this machine may trip the safe state between two of these polls
                     return state in (TccState.ENGAGING, TccState.SLIP, TccState.FAIL_SAFE)
 
                 assert wait_for(engaged, timeout=60), f"the routine did not engage the clutch: states {states}"
