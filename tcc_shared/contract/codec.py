@@ -21,7 +21,8 @@ frames are counted but do not count against the message: anyone on the bus can s
 and a bad frame after each good one must not starve the genuine sender.  Instead, more rejected frames on
 an ID within a window than its sender can send (``flood_factor`` x the cycles of the window) flag a flood
 on that ID.  Optionally (a time base set by the real-time scheduler), frames older than their timeout when
-they reach the receiver -- queued during a stall -- are STALE.
+they reach the receiver -- queued during a stall -- are STALE; the first fresh frame after them starts a
+new alive-counter reference (the sender counted on through the stall).
 
 SecOC (``tcc_shared.contract.secoc``): a message whose DBC ``SecOCKeyId`` is set carries freshness and a truncated CMAC
 after its payload when the nodes are given keys; the frame is then ``SecOCFrameLength`` bytes long, CAN
@@ -757,7 +758,11 @@ class Receiver:
                 t_frame = min(now, ts - base)
                 if now - t_frame > st.timeout + 1e-9 and spec.cycle_time:
                     # queued while this node stalled: the sender's data of then, not of now (not the
-                    # sender's fault, so it does not count towards a flood either)
+                    # sender's fault, so it does not count towards a flood either).  The sender's counter
+                    # moved on meanwhile: the next fresh frame starts a new counter reference, as after
+                    # an E2E timeout, rather than being judged against the frame before the stall
+                    st.last_counter = None
+                    st.candidate = None
                     return Classification.STALE
         data = msg.data
         if bool(msg.is_fd) != st.is_fd:

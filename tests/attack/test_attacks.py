@@ -107,6 +107,9 @@ def test_stall_then_burst_frames_are_stale_and_the_tcu_reengages_by_the_ramp(con
         core.on_frame(m, now)
     tick(now)
     assert core.rx.counts[Classification.STALE] >= 189 + 99  # speed: 10 ms timeout; torque: 100 ms
+    # the fresh frames behind the stale ones continue the sender's sequence: the receiver re-synchronises
+    # its counter reference, so none of them is a WRONG_SEQUENCE
+    assert core.rx.counts[Classification.WRONG_SEQUENCE] == 0
     assert core.counters.output_gaps == 1 and core.state == TccState.OPEN and core.pressure == 0.0
     for j in range(k + 201, k + 1200):
         for m in _speed_frames(tx, j * 1e-3, epoch0):
