@@ -121,6 +121,28 @@ def test_multi_input_kernels_follow_the_reference(name):
     np.testing.assert_allclose(fast.record.d_hat, ref.record.d_hat, rtol=REL, atol=REL * 1e3)
 
 
+@pytest.mark.parametrize("name", ["ddobc", "idobc", "dopc", "pi"])
+@pytest.mark.parametrize("how", ["deepcopy", "pickle"])
+def test_a_copied_core_steps_its_own_state(name, how):
+    """The generated kernel is bound to its core's filters and estimators: a copy (the margin analysis
+    deep-copies controllers) must step its own state, not the original's, and give the same numbers."""
+    import copy
+    import pickle
+
+    original = _thesis_cores(True)[name]
+    y, r, u = np.array([157.0, 152.0, 150.0]), np.array([150.0, 148.0, 147.0]), np.zeros(3)
+    original.reset(y, u)
+    for _ in range(5):
+        original.step(y, r, u, 0, 1e-3)
+    twin = copy.deepcopy(original) if how == "deepcopy" else pickle.loads(pickle.dumps(original))
+    before = original.record.x_hat.copy()
+    for k in range(50):
+        np.testing.assert_array_equal(twin.step(y + 0.1 * k, r, u, 0, 1e-3), original.step(y + 0.1 * k, r, u, 0, 1e-3))
+    twin.step(y, r, u, 0, 1e-3)  # the copy moves on alone
+    assert not np.array_equal(twin.record.x_hat, original.record.x_hat)
+    assert not np.array_equal(original.record.x_hat, before)
+
+
 @pytest.mark.parametrize(
     "spec",
     [

@@ -163,8 +163,9 @@ numpy reference path (``RunSpec(kernels=False)``)."""
 
 def _stage_run(path: str) -> dict[str, float]:
     """One lockstep run with the loop of ``run_closed_loop`` written out and each stage timed: µs per
-    tick (mean) for the emulator's tick, the TCU's tick, the two deliveries, the sends and the recorder,
-    and the realtime factor of the whole (timers included)."""
+    tick (mean) for the emulator's tick, the TCU's tick, the two deliveries, the sends and the recorder;
+    the full TCU tick per tick (its frames received, then its tick: median and p99, µs); and the realtime
+    factor of the whole (timers included)."""
     import gc
     import os
 
@@ -190,6 +191,8 @@ def _stage_run(path: str) -> dict[str, float]:
 
     clock = time.perf_counter_ns
     t = dict.fromkeys(("emulator", "tcu", "deliver", "send", "recorder"), 0)
+    full_tcu: list[int] = []  # per tick: the TCU's reception (E2E, decode, checks) and its tick, ns
+    add_full = full_tcu.append
 
     class Feed(can.Listener):
         """The recorder fed as each frame is sent, its own time counted apart from the send's."""
@@ -236,6 +239,7 @@ def _stage_run(path: str) -> dict[str, float]:
         t["emulator"] += c2 - c1
         t["send"] += c3 - c2 + c6 - c5
         t["tcu"] += c5 - c4
+        add_full(c5 - c3)
     c0 = clock()
     recorder.feed_all(sent)
     t["recorder"] += clock() - c0
@@ -247,6 +251,8 @@ def _stage_run(path: str) -> dict[str, float]:
     if generic:
         t["send"] -= t["recorder"]  # the recorder ran inside the sends
     out_us = {k: v / n / 1e3 for k, v in t.items()}
+    full = percentiles(full_tcu)
+    out_us["tcu_full_median"], out_us["tcu_full_p99"] = full["median"], full["p99"]
     out_us["realtime_factor"] = n * period / wall
     return out_us
 
@@ -368,6 +374,9 @@ def main() -> int:
         for path, st in result["stages_us_per_tick"].items():
             parts = "  ".join(f"{k} {st[k]:5.1f}" for k in ("emulator", "tcu", "deliver", "send", "recorder"))
             print(f"  {path:<22} {parts}   realtime factor {st['realtime_factor']:5.2f}")
+        print("full TCU tick (its frames received: E2E, decode, checks; then its tick: control, frames built), us:")
+        for path, st in result["stages_us_per_tick"].items():
+            print(f"  {path:<22} median {st['tcu_full_median']:5.1f}   p99 {st['tcu_full_p99']:5.1f}")
         for k, v in result.get("trace_inspect", {}).items():
             print(f"trace inspect {k}: {v:.2f}")
     return 0

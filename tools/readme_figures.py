@@ -6,7 +6,8 @@
 Sections: the loop margins of every design; the steady hold's low-passed error split into the firing
 band and the control band (why a 0.5 RPM target is out of reach for the metric as defined); the
 tip-in with a 30 %-weak clutch on the first drive, from a stored calibration and without learning;
-an unknown load against the same load reported at once; the tipout recovery; the summary of the
+an unknown load against the same load reported at once; the lock-up budget of the unknown-torque
+events (how much of the slip's dip lies above every loop's crossover); the tipout recovery; the summary of the
 physical-disturbance study per condition and controller.
 """
 
@@ -146,6 +147,37 @@ def unknown_against_told() -> None:
         )
 
 
+def lockup_budget() -> None:
+    """Why the unknown-torque events lock up at a 40 RPM target: the true slip error split, zero-phase,
+    at the fastest design's crossover -- above it no loop attenuates anything (|S| >= 1), so that part's
+    dip is spent before control acts.  An in-band deviation within what is left of the target minus the
+    5 RPM lock-up band cannot lock up whatever the two parts' phase (sufficient, not necessary: their
+    dips need not coincide)."""
+    from tcc_tools.margins import margins as loop_margins
+    from tcc_tools.metrics import LOCKUP_RPM
+
+    split_hz = max(loop_margins(c).crossover_rad_s for c in CONTROLLERS) / (2 * math.pi)
+    print(f"## lock-up budget (hold, nominal plant, seed 0; split at the fastest crossover, {split_hz:.1f} Hz)")
+    for dist in ("accessory", "misfire"):
+        for c in CONTROLLERS:
+            r = run_closed_loop(RunSpec(controller=c, scenario="hold", disturbances=(dist,)))
+            d = r.data
+            t = d["t"]
+            err = d["pump_rpm"] - d["turbine_rpm"] - d["target_rpm"]
+            spec = np.fft.rfft(err)
+            f = np.fft.rfftfreq(len(err), 1e-3)
+            low = np.fft.irfft(np.where(f < split_hz, spec, 0.0), len(err))
+            high = err - low
+            before, during = (t >= 3.0) & (t < 4.0), (t >= 4.0) & (t < 6.5)
+            target = float(np.median(d["target_rpm"][during]))
+            allowed = target - LOCKUP_RPM + float(high[during].min())
+            print(
+                f"{dist:9s} {c:6s} above-band dip {high[before].min():6.1f} before, {high[during].min():6.1f} in the "
+                f"event; in-band deviation safe at any phase {allowed:5.1f}, reached {low[during].min():6.1f} RPM; "
+                f"lock-ups {r.metrics['lockup_events']}"
+            )
+
+
 def tipout() -> None:
     print("## tipout scenario (10 %, seed 0): slip (50 ms mean) back within 20 RPM of target after the tip-in")
     for c in CONTROLLERS:
@@ -200,13 +232,16 @@ def study(path: str) -> None:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--study", metavar="CSV", help="summarise a physical-study results.csv too")
-    p.add_argument("--only", choices=("margins", "steady", "tipin", "unknown", "tipout", "study"), help="one section")
+    p.add_argument(
+        "--only", choices=("margins", "steady", "tipin", "unknown", "lockup", "tipout", "study"), help="one section"
+    )
     args = p.parse_args(argv)
     sections = {
         "margins": margins,
         "steady": steady_floor,
         "tipin": tipin_weak_clutch,
         "unknown": unknown_against_told,
+        "lockup": lockup_budget,
         "tipout": tipout,
     }
     for name, fn in sections.items():

@@ -19,9 +19,13 @@ On -1 the clutch torque is known to be zero, the estimate stays exact, and freez
 the loop at the floor: the estimate that holds the request below the floor could never be revised, and
 the slip error would persist.
 
-Kernels.  Built with ``kernel=True`` a core also has ``step_floats``: the same equations in plain
-floats on tuples and lists (``step`` then calls it), for the 1 ms loop, where numpy's per-call overhead
-on 2- to 5-element arrays is most of the cost.  ``step`` with ``kernel=False`` is the reference written
+Kernels.  Every core also has ``step_floats`` (``step`` calls it when built with ``kernel=True``): the
+same equations in plain floats, for the 1 ms loop, where numpy's per-call overhead on 2- to 5-element
+arrays is most of the cost.  It runs a function each core's ``_generate_kernel`` writes for its design
+at construction -- every product of a matrix row and a vector written out left to right with the
+coefficients as exact float literals, the dimensions unrolled, the coefficients that depend on ``dt``
+recomputed only when it changes -- because a loop over such short rows spends its time in
+``sum``/``map``/``zip``, not in the arithmetic.  ``step`` with ``kernel=False`` is the reference written
 with the matrices.  The two differ by rounding only -- numpy's ``@`` goes through BLAS, whose kernels
 reorder and fuse (FMA) the sums -- and both keep their state in the same plain-float attributes.
 """
@@ -29,9 +33,8 @@ reorder and fuse (FMA) the sums -- and both keep their state in the same plain-f
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from operator import mul
 
 import numpy as np
 
@@ -110,6 +113,94 @@ def _floats(a: FloatArray | Sequence[float]) -> list[float]:
     return [float(v) for v in a]
 
 
+def _dot(row: Sequence[float | str], names: Sequence[str]) -> str:
+    """Source of ``sum(map(mul, row, values))`` unrolled, the coefficients as exact float literals (or
+    the names of variables holding them): the same products summed in the same order (``0 + a`` is
+    ``a``), so the same number to the bit."""
+    if not row:
+        return "0"
+    terms = (f"{c if isinstance(c, str) else repr(float(c))} * {v}" for c, v in zip(row, names, strict=True))
+    return "(" + " + ".join(terms) + ")"
+
+
+def _vars(prefix: str, n: int) -> list[str]:
+    return [f"{prefix}{i}" for i in range(n)]
+
+
+def _check_finite(label: str, *matrices: Sequence[Sequence[float]]) -> None:
+    if not all(math.isfinite(c) for m in matrices for row in m for c in row):
+        raise DesignError(f"{label}: a non-finite coefficient in the design")
+
+
+def _regulator_source(tracking: _Tracking, law: AffineLaw, x: list[str], r: list[str], d: list[str]) -> list[str]:
+    """Kernel lines of :meth:`_Tracking.step` (its reference-model factor ``a_r`` in scope) and of
+    :class:`AffineLaw`, (4.12) / (5.43), on the named state ``x``, reference ``r`` and estimate ``d``;
+    the last line returns the input."""
+    lines = []
+    xi_term = ""
+    if tracking.enabled:
+        nr = len(tracking._C)
+        xi = _vars("xi", nr)
+        lines += [
+            *(f"    m{j} = a_r * tracking._rm[{j}] + (1.0 - a_r) * {r[j]}" for j in range(nr)),
+            f"    tracking._rm = [{', '.join(f'm{j}' for j in range(nr))}]",
+            *(f"    e{j} = {_dot(row, x)} - m{j}" for j, row in enumerate(tracking._C)),
+            f"    if saturated and sign(-{_dot(tracking._Ki0, _vars('e', nr))}) == saturated:",
+            f"        {', '.join(xi)}, = tracking._xi",
+            "    else:",
+            f"        {', '.join(xi)} = " + ", ".join(f"tracking._xi[{j}] + e{j} * dt" for j in range(nr)),
+            f"        tracking._xi = [{', '.join(xi)}]",
+        ]
+    out = []
+    for i, u_e in enumerate(law.u_e):
+        if tracking.enabled:
+            xi_term = f" - {_dot(law.K_i[i], _vars('xi', len(tracking._C)))}"
+        lines.append(
+            f"    out{i} = {u_e!r} - {_dot(law.K[i], x)} + {_dot(law.N[i], r)} - {_dot(law.B_d[i], d)}"
+            f" + {law.k_w[i]!r} * w{xi_term}"
+        )
+        out.append(f"out{i}")
+    lines.append(f"    return [{', '.join(out)}]")
+    return lines
+
+
+def _kernel_head(y: list[str], r: list[str], u: list[str]) -> list[str]:
+    """The kernel's signature (that of ``step_floats``) and its arguments unpacked into the names."""
+    return [
+        "def step(y, r, u_applied, saturated, dt, w=0.0):",
+        f"    {', '.join(y)}, = y",
+        f"    {', '.join(r)}, = r",
+        f"    {', '.join(u)}, = u_applied",
+    ]
+
+
+def _open_loop_source(
+    idx: list[int],
+    A: Sequence[Sequence[float]],
+    B: Sequence[Sequence[float]],
+    e: Sequence[float],
+    names: dict[str, list[str]],
+) -> list[str]:
+    """Lines setting ``xn`` from the old state ``x``: the measured states from ``y``, the others one Euler
+    step of their own rows from ``x`` and the input ``u`` (plus ``g_w<i>`` when ``names`` has ``known``)."""
+    x, xn, y, u = names["x"], names["xn"], names["y"], names["u"]
+    lines = []
+    for i in range(len(x)):
+        if i in idx:
+            lines.append(f"    {xn[i]} = {y[idx.index(i)]}")
+        else:
+            known = f" + g_w{i}" if "known" in names else ""
+            lines.append(f"    {xn[i]} = {x[i]} + dt * ({_dot(A[i], x)} + {_dot(B[i], u)} + {e[i]!r}{known})")
+    return lines
+
+
+def _compile_kernel(lines: list[str], names: dict[str, object], label: str) -> Callable[..., list[float]]:
+    """The function ``step`` the source ``lines`` define, its free names from ``names``."""
+    scope = {"substeps": _substeps, "exp": math.exp, "sign": _sign, **names}
+    exec(compile("\n".join(lines) + "\n", f"<{label} kernel>", "exec"), scope)
+    return scope["step"]  # type: ignore[return-value]
+
+
 class _Tracking:
     """Integral action's state: ``xi' = C_r x - r_m``, ``r_m`` the reference through the slip pole.
 
@@ -117,7 +208,7 @@ class _Tracking:
     keeps a reference step from winding the integrator up (the feedback and the steady-state law
     already track it); what remains is the error the model does not explain, e.g. behind a ramping load.
     The integral holds while the input it asks for is clamped (anti-windup).  State in plain floats
-    (``_xi``, ``_rm``); :meth:`step` on arrays, :meth:`step_floats` the same in plain floats."""
+    (``_xi``, ``_rm``); :meth:`step` on arrays, the cores' generated kernels the same in plain floats."""
 
     def __init__(
         self,
@@ -159,19 +250,28 @@ class _Tracking:
         xi = np.array(self._xi) + error * dt
         self._xi = _floats(xi)
         return xi
-
-    def step_floats(self, x: Sequence[float], r: Sequence[float], saturated: int, dt: float) -> list[float] | None:
-        """:meth:`step` in plain floats."""
-        if not self.enabled:
-            return None
-        a = math.exp(-self.pole * dt)
-        r_m = [a * m + (1.0 - a) * ri for m, ri in zip(self._rm, r, strict=True)]
-        self._rm = r_m
-        error = [sum(map(mul, row, x)) - m for row, m in zip(self._C, r_m, strict=True)]
-        if saturated and _sign(-sum(map(mul, self._Ki0, error))) == saturated:
-            return self._xi
         self._xi = [xi + e * dt for xi, e in zip(self._xi, error, strict=True)]
         return self._xi
+
+
+class _GeneratedKernel:
+    """A core whose ``step_floats`` is a function generated for its design (``_generate_kernel``, bound
+    to the object's own filters and estimators as ``_fused``).  Copies and pickles carry the state, not
+    the function: the copy generates its own."""
+
+    _fused: Callable[..., list[float]]
+
+    def _generate_kernel(self) -> Callable[..., list[float]]:
+        raise NotImplementedError
+
+    def __getstate__(self) -> dict[str, object]:
+        state = self.__dict__.copy()
+        del state["_fused"]
+        return state
+
+    def __setstate__(self, state: dict[str, object]) -> None:
+        self.__dict__.update(state)
+        self._fused = self._generate_kernel()
 
 
 @dataclass
@@ -182,7 +282,7 @@ class CoreRecord:
     d_hat: FloatArray
 
 
-class DDobcCore:
+class DDobcCore(_GeneratedKernel):
     """D-DOBC (4.3)-(4.12): Luenberger observer of ``[x; d]`` (4.5), state feedback, setpoint gain, and
     disturbance cancellation, ``u = -K x_hat + N r - B_d d_hat`` (4.12).  The augmented state
     ``z = [x_hat; d_hat]`` is kept in plain floats (``_z``; :attr:`z` as an array)."""
@@ -215,6 +315,40 @@ class DDobcCore:
         self._F = _rows(self.F)
         self._G = _rows(self.G)
         self._law: AffineLaw = self.regulator.affine()
+        self._fused = self._generate_kernel()
+
+    def _generate_kernel(self) -> Callable[..., list[float]]:
+        """:meth:`step_floats` generated for this design, as :meth:`IDobcCore._generate_kernel`: (4.5)
+        by Euler with the products written out, the frozen estimate, and (4.12)."""
+        law = self._law
+        _check_finite("D-DOBC", self._F, self._G, self.tracking._C, law.K, law.N, law.B_d, law.K_i)
+        _check_finite("D-DOBC", [law.k_w, law.u_e])
+        nx, nz = self.n, len(self._F)
+        ny, m = len(self.model.C), self.model.B.shape[1]
+        nr = len(self.tracking._C)
+        y, u, r, z = _vars("y", ny), _vars("u", m), _vars("r", nr), _vars("z", nz)
+        x, d, d_old = z[:nx], z[nx:], _vars("d_old", nz - nx)
+        lines = [
+            *_kernel_head(y, r, u),
+            "    if dt != cache[0]:",
+            "        ns, h = substeps(dt)",
+            f"        cache[:] = (dt, ns, h, exp(-{float(self.tracking.pole)!r} * dt))",
+            "    _, ns, h, a_r = cache",
+            # B_a u + L y + e_a + k_a w, the inputs in the order (u, y, 1, w)
+            *(f"    drive{i} = {_dot(row, [*u, *y, '1.0', 'w'])}" for i, row in enumerate(self._G)),
+            f"    {', '.join(z)}, = core._z",
+            f"    {', '.join(d_old)}, = {', '.join(d)},",
+            "    for _ in range(ns):  # (4.5), Euler",
+            f"        {', '.join(z)} = "
+            + ", ".join(f"{z[i]} + h * ({_dot(row, z)} + drive{i})" for i, row in enumerate(self._F)),
+            "    if saturated > 0:  # the disturbance estimate frozen",
+            f"        {', '.join(d)}, = {', '.join(d_old)},",
+            f"    core._z = [{', '.join(z)}]",
+            *_regulator_source(self.tracking, law, x, r, d),  # (4.12)
+        ]
+        return _compile_kernel(
+            lines, {"core": self, "tracking": self.tracking, "cache": [math.nan, 1, 0.0, 0.0]}, "D-DOBC"
+        )
 
     @property
     def z(self) -> FloatArray:
@@ -268,25 +402,12 @@ class DDobcCore:
         dt: float,
         w: float = 0.0,
     ) -> list[float]:
-        """:meth:`step` in plain floats: (4.5) and (4.12) on tuples."""
-        n, h = _substeps(dt)
-        inputs = (*u_applied, *y, 1.0, w)
-        drive = [sum(map(mul, row, inputs)) for row in self._G]  # B_a u + L y + e_a + k_a w
-        z = self._z
-        for _ in range(n):
-            z = [
-                zi + h * (sum(map(mul, row, z)) + di) for zi, row, di in zip(z, self._F, drive, strict=True)
-            ]  # (4.5), Euler
-        nx = self.n
-        if saturated > 0:
-            z[nx:] = self._z[nx:]  # the disturbance estimate frozen
-        self._z = z
-        x = z[:nx]
-        xi = self.tracking.step_floats(x, r, saturated, dt)
-        return self._law(x, r, z[nx:], w, xi)  # (4.12)
+        """:meth:`step` in plain floats: (4.5) and (4.12), by the kernel :meth:`_generate_kernel` wrote
+        for this design."""
+        return self._fused(y, r, u_applied, saturated, dt, w)
 
 
-class IDobcCore:
+class IDobcCore(_GeneratedKernel):
     """I-DOBC (5.2)-(5.43): unknown input observer for ``x_bar``, SVF + RLS/LMS for ``d_hat`` per
     disturbed channel, and the combined law ``u = -K x + N r - B_d d_hat`` (5.43).
 
@@ -346,6 +467,67 @@ class IDobcCore:
         self._D = _rows(self._wdrive)
         self._Gy = _rows(u.G)
         self._law: AffineLaw = self.regulator.affine()
+        self._fused = self._generate_kernel()
+
+    def _generate_kernel(self) -> Callable[..., list[float]]:
+        """:meth:`step_floats` generated for this design: every matrix product written out with its
+        coefficients as float literals, the dimensions unrolled, the per-``dt`` coefficients (substeps,
+        the SVF's and the reference model's exponentials) computed again only when ``dt`` changes.
+        Each row's products are summed left to right as ``sum(map(mul, row, x))`` would, so it gives
+        what such a loop gives to the bit; ``tests/test_controller_kernels.py`` holds it to the numpy
+        reference :meth:`step` with ``kernel=False``."""
+        law = self._law
+        _check_finite("I-DOBC", self._D, self._N, self._Gy, self._A, self._B, [self._e, self._k, [self.p]])
+        _check_finite("I-DOBC", self.tracking._C, law.K, law.N, law.B_d, law.K_i, [law.k_w, law.u_e])
+        n, m, ny = self.n, len(self.u_filters), len(self._Gy[0])
+        nr, nd = len(self.tracking._C), len(self.channels)
+        y, u, r, v, xb = _vars("y", ny), _vars("u", m), _vars("r", nr), _vars("v", n), _vars("xb", n)
+        xf, uf, d = _vars("xf", n), _vars("uf", m), _vars("d", nd)
+        track = self.tracking
+        p = repr(float(self.p))
+        lines = [
+            *_kernel_head(y, r, u),
+            "    if dt != cache[0]:",
+            "        ns, h = substeps(dt)",
+            f"        a = exp(-{p} * dt)",
+            f"        cache[:] = (dt, ns, h, a, (1.0 - a) / {p}, exp(-{float(track.pole)!r} * dt))",
+            "    _, ns, h, a, b, a_r = cache",
+            # J y + H u + Y e + Y g w, the inputs in the order (y, u, 1, w)
+            *(f"    drive{i} = {_dot(row, [*y, *u, '1.0', 'w'])}" for i, row in enumerate(self._D)),
+            f"    {', '.join(v)}, = core._v",
+            "    for _ in range(ns):  # (5.3), Euler",
+            f"        {', '.join(v)} = "
+            + ", ".join(f"{v[i]} + h * ({_dot(row, v)} + drive{i})" for i, row in enumerate(self._N)),
+            f"    core._v = [{', '.join(v)}]",
+            *(f"    {xb[i]} = {v[i]} + {_dot(row, y)}  # (5.2)" for i, row in enumerate(self._Gy)),
+            f"    core._xb = [{', '.join(xb)}]",
+            # the state-variable filters (5.22), (5.24), (5.25): FirstOrderFilter.step, sharing the pole p
+            *(f"    x_filter{i}.y = {xf[i]} = a * x_filter{i}.y + b * {xb[i]}" for i in range(n)),
+            *(f"    u_filter{i}.y = {uf[i]} = a * u_filter{i}.y + b * {u[i]}" for i in range(m)),
+            "    one_filter.y = one_f = a * one_filter.y + b * 1.0",
+            "    w_filter.y = w_f = a * w_filter.y + b * w",
+            "    d = core._d",
+            "    if saturated <= 0:",
+        ]
+        for k, i in enumerate(self.channels):  # (5.23) D x / F = x - p x_f, the regression target (5.27)
+            lines += [
+                f"        z = {xb[i]} - {p} * {xf[i]} - {_dot(self._A[i], xf)} - {_dot(self._B[i], uf)}"
+                f" - {self._e[i]!r} * one_f - {self._k[i]!r} * w_f",
+                f"        d[{k}] = estimator{k}(z, one_f, dt)  # (5.31)-(5.36)",
+            ]
+        lines.append(f"    {', '.join(d)}, = d")
+        lines += _regulator_source(track, law, xb, r, d)  # (5.43)
+        names: dict[str, object] = {
+            "core": self,
+            "tracking": track,
+            "cache": [math.nan, 1, 0.0, 0.0, 0.0, 0.0],
+            "one_filter": self.one_filter,
+            "w_filter": self.w_filter,
+            **{f"x_filter{i}": f for i, f in enumerate(self.x_filters)},
+            **{f"u_filter{i}": f for i, f in enumerate(self.u_filters)},
+            **{f"estimator{k}": e.step for k, e in enumerate(self.estimators)},
+        }
+        return _compile_kernel(lines, names, "I-DOBC")
 
     @property
     def w(self) -> FloatArray:
@@ -437,46 +619,12 @@ class IDobcCore:
         dt: float,
         w: float = 0.0,
     ) -> list[float]:
-        """:meth:`step` in plain floats: (5.2)-(5.3), the SVF and estimators, and (5.43) on tuples."""
-        n, h = _substeps(dt)
-        inputs = (*y, *u_applied, 1.0, w)
-        drive = [sum(map(mul, row, inputs)) for row in self._D]  # J y + H u + Y e + Y g w
-        v = self._v
-        for _ in range(n):
-            v = [
-                vi + h * (sum(map(mul, row, v)) + di) for vi, row, di in zip(v, self._N, drive, strict=True)
-            ]  # (5.3), Euler
-        self._v = v
-        self._xb = xb = [vi + sum(map(mul, row, y)) for vi, row in zip(v, self._Gy, strict=True)]  # (5.2)
-        # the state-variable filters (5.22), (5.24), (5.25) share the pole p: FirstOrderFilter.step
-        # written out with its coefficients computed once
-        p = self.p
-        a = math.exp(-p * dt)
-        b = (1.0 - a) / p
-        xf = []
-        for f, v_i in zip(self.x_filters, xb, strict=True):
-            f.y = a * f.y + b * v_i
-            xf.append(f.y)
-        uf = []
-        for f, u_i in zip(self.u_filters, u_applied, strict=True):
-            f.y = a * f.y + b * u_i
-            uf.append(f.y)
-        f = self.one_filter
-        f.y = one_f = a * f.y + b * 1.0
-        f = self.w_filter
-        f.y = w_f = a * f.y + b * w
-        A, B, e, g = self._A, self._B, self._e, self._k
-        if saturated <= 0:
-            d = self._d
-            for k, i in enumerate(self.channels):
-                # (5.23) D x / F = x - p x_f, then the regression target (5.27)
-                z = xb[i] - p * xf[i] - sum(map(mul, A[i], xf)) - sum(map(mul, B[i], uf)) - e[i] * one_f - g[i] * w_f
-                d[k] = self.estimators[k].step(z, one_f, dt)  # (5.31)-(5.36)
-        xi = self.tracking.step_floats(xb, r, saturated, dt)
-        return self._law(xb, r, self._d, w, xi)  # (5.43)
+        """:meth:`step` in plain floats: (5.2)-(5.3), the SVF and estimators, and (5.43), by the kernel
+        :meth:`_generate_kernel` wrote for this design."""
+        return self._fused(y, r, u_applied, saturated, dt, w)
 
 
-class DopcCore:
+class DopcCore(_GeneratedKernel):
     """DA-DOPC (3.2)-(3.19): one-step-ahead law with Q/R weighting and an LMS disturbance estimate.
 
     (3.14) is printed with ``(R - B^T C^T Q C B)^{-1}``; minimising (3.3) gives ``+`` (the Hessian is
@@ -532,6 +680,48 @@ class DopcCore:
         self._e = _floats(model.e)
         self._kn = [0.0] * model.A.shape[0] if known is None else _floats(known)
         self._kk = _floats(self._k_known)
+        self._fused = self._generate_kernel()
+
+    def _generate_kernel(self) -> Callable[..., list[float]]:
+        """:meth:`step_floats` generated for this design, as :meth:`IDobcCore._generate_kernel`: the
+        Euler model (2.42)-(2.44), the LMS (3.18)-(3.19) and (3.14), the gain of (3.14) read again only
+        when ``dt`` changes (it depends on it)."""
+        A, B, C, e, kn, kk = self._A, self._B, self._C, self._e, self._kn, self._kk
+        _check_finite("DA-DOPC", A, B, C, [e, kn, kk, [self.mu]])
+        nx, m, nr, ny = len(A), len(B[0]), len(C), len(self.idx)
+        y, u, r, x, xn = _vars("y", ny), _vars("u", m), _vars("r", nr), _vars("x", nx), _vars("xn", nx)
+        dh, uk, xp, err = _vars("dh", nr), _vars("uk", m), _vars("xp", nx), _vars("er", nr)
+        gain = [[f"g{i}_{j}" for j in range(nr)] for i in range(m)]
+        flat = [g for row in gain for g in row]
+        mu = repr(float(self.mu))
+        lines = [
+            *_kernel_head(y, r, u),
+            "    if dt != cache[0]:",
+            "        cache[:] = (dt, *[g for row in core.gain_rows(dt) for g in row])",
+            f"    _, {', '.join(flat)}, = cache",
+            f"    {', '.join(x)}, = core._x",
+            *(f"    g_w{i} = {kn[i]!r} * w" for i in range(nx)),
+            *_open_loop_source(self.idx, A, B, e, {"x": x, "xn": xn, "y": y, "u": u, "known": []}),
+            f"    core._x = [{', '.join(xn)}]",
+            f"    {', '.join(dh)}, = core._dh",
+            "    last_r = core._last_r",
+            "    if last_r is not None and saturated <= 0:",
+            *(f"        s{j} = {mu} * ({_dot(C[j], xn)} - last_r[{j}])  # (3.18)-(3.19)" for j in range(nr)),
+            # conditional integration at the floor
+            f"        if not (saturated < 0 and {_dot(gain[0], _vars('s', nr))} > 0.0):",
+            f"            {', '.join(dh)} = " + ", ".join(f"{dh[j]} + s{j}" for j in range(nr)),
+            f"            core._dh = [{', '.join(dh)}]",
+            f"    core._last_r = [{', '.join(r)}]",
+            "    w_step = w - core._w0",
+            *(f"    {uk[i]} = {kk[i]!r} * w_step" for i in range(m)),
+            *(
+                f"    {xp[i]} = {xn[i]} + dt * ({_dot(A[i], xn)} + {e[i]!r} + g_w{i} + {_dot(B[i], uk)})"
+                for i in range(nx)
+            ),
+            *(f"    {err[j]} = {r[j]} - ({_dot(C[j], xp)} + {dh[j]})" for j in range(nr)),
+            f"    return [{', '.join(f'{_dot(gain[i], err)} + {uk[i]}' for i in range(m))}]  # (3.14)",
+        ]
+        return _compile_kernel(lines, {"core": self, "cache": [math.nan] * (1 + len(flat))}, "DA-DOPC")
 
     @property
     def x(self) -> FloatArray:
@@ -609,36 +799,12 @@ class DopcCore:
         dt: float,
         w: float = 0.0,
     ) -> list[float]:
-        """:meth:`step` in plain floats: the Euler model (2.42)-(2.44), (3.14) and (3.18)-(3.19)."""
-        A, B, C, e = self._A, self._B, self._C, self._e
-        x = self._x
-        x_new = list(x)
-        for k, i in enumerate(self.idx):
-            x_new[i] = y[k]
-        g = [gi * w for gi in self._kn]
-        for i in self.unmeasured:  # open-loop reconstruction of unmeasured states
-            x_new[i] = x[i] + dt * (sum(map(mul, A[i], x)) + sum(map(mul, B[i], u_applied)) + e[i] + g[i])
-        self._x = x_new
-        gain = self.gain_rows(dt)
-        if self._last_r is not None and saturated <= 0:
-            step = [
-                self.mu * (sum(map(mul, row, x_new)) - lr) for row, lr in zip(C, self._last_r, strict=True)
-            ]  # (3.18)-(3.19)
-            if not (saturated < 0 and sum(map(mul, gain[0], step)) > 0.0):  # conditional integration at the floor
-                self._dh = [d + s for d, s in zip(self._dh, step, strict=True)]
-        self._last_r = list(r)
-        u_k = [k * (w - self._w0) for k in self._kk]
-        x_pred = [
-            xi + dt * (sum(map(mul, A[i], x_new)) + e[i] + g[i] + sum(map(mul, B[i], u_k)))
-            for i, xi in enumerate(x_new)
-        ]
-        err = [
-            ri - (sum(map(mul, row, x_pred)) + d) for ri, row, d in zip(r, C, self._dh, strict=True)
-        ]  # y* - C A_bar x - C e_bar - d
-        return [sum(map(mul, row, err)) + uk for row, uk in zip(gain, u_k, strict=True)]  # (3.14)
+        """:meth:`step` in plain floats: the Euler model (2.42)-(2.44), (3.14) and (3.18)-(3.19), by the
+        kernel :meth:`_generate_kernel` wrote for this design."""
+        return self._fused(y, r, u_applied, saturated, dt, w)
 
 
-class PiCore:
+class PiCore(_GeneratedKernel):
     """PI on the tracked outputs with conditional-integration anti-windup (production TCUs, thesis [5]).
 
     Each output is treated as ``y' = -a y + g u``; ``a`` is the tracked output's own model pole
@@ -665,6 +831,38 @@ class PiCore:
         self._A, self._B, self._C, self._gp = _rows(model.A), _rows(model.B), _rows(C_r), _rows(self.g_pinv)
         self._e = _floats(model.e)
         self._kp, self._ki = _floats(self.kp), _floats(self.ki)
+        self._fused = self._generate_kernel()
+
+    def _generate_kernel(self) -> Callable[..., list[float]]:
+        """:meth:`step_floats` generated for this design, as :meth:`IDobcCore._generate_kernel`."""
+        A, B, C, e, gp, kp, ki = self._A, self._B, self._C, self._e, self._gp, self._kp, self._ki
+        _check_finite("PI", A, B, C, gp, [e, kp, ki])
+        nx, m, nr, ny = len(A), len(B[0]), len(C), len(self.idx)
+        y, u, r, x, xn = _vars("y", ny), _vars("u", m), _vars("r", nr), _vars("x", nx), _vars("xn", nx)
+        err, inc, integ, drive = _vars("er", nr), _vars("inc", nr), _vars("i", nr), _vars("dr", nr)
+        lines = [
+            *_kernel_head(y, r, u),
+            f"    {', '.join(x)}, = core._x",
+            *_open_loop_source(self.idx, A, B, e, {"x": x, "xn": xn, "y": y, "u": u}),
+            f"    core._x = [{', '.join(xn)}]",
+            *(f"    {err[j]} = {r[j]} - {_dot(C[j], xn)}" for j in range(nr)),
+            *(f"    {inc[j]} = {err[j]} * dt" for j in range(nr)),
+            "    if saturated:  # conditional integration: hold the channels pushing further into the clamp",
+            *(f"        ki_inc{j} = {ki[j]!r} * {inc[j]}" for j in range(nr)),
+            *(f"        push{i} = sign({_dot(row, _vars('ki_inc', nr))})" for i, row in enumerate(gp)),
+        ]
+        if len(gp) == 1:
+            lines += ["        if push0 == saturated:", f"            {', '.join(inc)}, = {', '.join(['0.0'] * nr)},"]
+        else:
+            lines += [f"        {inc[j]} = 0.0 if push{j} == saturated else {inc[j]}" for j in range(nr)]
+        lines += [
+            f"    {', '.join(integ)}, = core._int",
+            f"    {', '.join(integ)}, = " + ", ".join(f"{integ[j]} + {inc[j]}" for j in range(nr)) + ",",
+            f"    core._int = [{', '.join(integ)}]",
+            *(f"    {drive[j]} = {kp[j]!r} * {err[j]} + {ki[j]!r} * {integ[j]}" for j in range(nr)),
+            f"    return [{', '.join(_dot(row, drive) for row in gp)}]",
+        ]
+        return _compile_kernel(lines, {"core": self}, "PI")
 
     @property
     def x(self) -> FloatArray:
@@ -727,26 +925,5 @@ class PiCore:
         dt: float,
         w: float = 0.0,
     ) -> list[float]:
-        """:meth:`step` in plain floats."""
-        A, B, e = self._A, self._B, self._e
-        x_old = self._x
-        x = list(x_old)
-        for k, i in enumerate(self.idx):
-            x[i] = y[k]
-        for i in range(len(x)):
-            if i not in self.idx:
-                x[i] = x_old[i] + dt * (sum(map(mul, A[i], x_old)) + sum(map(mul, B[i], u_applied)) + e[i])
-        self._x = x
-        err = [ri - sum(map(mul, row, x)) for ri, row in zip(r, self._C, strict=True)]
-        increment = [er * dt for er in err]
-        if saturated:  # conditional integration, as in step
-            ki_inc = [k * inc for k, inc in zip(self._ki, increment, strict=True)]
-            push = [_sign(sum(map(mul, row, ki_inc))) for row in self._gp]
-            if len(push) == 1:
-                if push[0] == saturated:
-                    increment = [0.0] * len(increment)
-            else:
-                increment = [0.0 if pu == saturated else inc for pu, inc in zip(push, increment, strict=True)]
-        self._int = integral = [i + inc for i, inc in zip(self._int, increment, strict=True)]
-        drive = [kp * er + ki * i for kp, er, ki, i in zip(self._kp, err, self._ki, integral, strict=True)]
-        return [sum(map(mul, row, drive)) for row in self._gp]
+        """:meth:`step` in plain floats, by the kernel :meth:`_generate_kernel` wrote for this design."""
+        return self._fused(y, r, u_applied, saturated, dt, w)
