@@ -180,17 +180,19 @@ def _open_loop_source(
     B: Sequence[Sequence[float]],
     e: Sequence[float],
     names: dict[str, list[str]],
+    known: bool = False,
 ) -> list[str]:
     """Lines setting ``xn`` from the old state ``x``: the measured states from ``y``, the others one Euler
-    step of their own rows from ``x`` and the input ``u`` (plus ``g_w<i>`` when ``names`` has ``known``)."""
+    step of their own rows from ``x`` and the input ``u`` (plus the known input's ``g_w<i>`` with
+    ``known``)."""
     x, xn, y, u = names["x"], names["xn"], names["y"], names["u"]
     lines = []
     for i in range(len(x)):
         if i in idx:
             lines.append(f"    {xn[i]} = {y[idx.index(i)]}")
         else:
-            known = f" + g_w{i}" if "known" in names else ""
-            lines.append(f"    {xn[i]} = {x[i]} + dt * ({_dot(A[i], x)} + {_dot(B[i], u)} + {e[i]!r}{known})")
+            known_term = f" + g_w{i}" if known else ""
+            lines.append(f"    {xn[i]} = {x[i]} + dt * ({_dot(A[i], x)} + {_dot(B[i], u)} + {e[i]!r}{known_term})")
     return lines
 
 
@@ -701,7 +703,7 @@ class DopcCore(_GeneratedKernel):
             f"    _, {', '.join(flat)}, = cache",
             f"    {', '.join(x)}, = core._x",
             *(f"    g_w{i} = {kn[i]!r} * w" for i in range(nx)),
-            *_open_loop_source(self.idx, A, B, e, {"x": x, "xn": xn, "y": y, "u": u, "known": []}),
+            *_open_loop_source(self.idx, A, B, e, {"x": x, "xn": xn, "y": y, "u": u}, known=True),
             f"    core._x = [{', '.join(xn)}]",
             f"    {', '.join(dh)}, = core._dh",
             "    last_r = core._last_r",
