@@ -52,6 +52,25 @@ def test_affine_law_is_the_regulator_law(x, r, d, w, xi, cancellation):
     assert _close(ref, got, scale)
 
 
+@settings(max_examples=300, deadline=None)
+@given(
+    row=st.lists(st.floats(-1e6, 1e6, allow_subnormal=False), min_size=1, max_size=6),
+    data=st.data(),
+)
+def test_a_written_out_row_sums_like_the_loop(row, data):
+    """The generated kernels write each row's products out as ``0.0 + c0 * x0 + c1 * x1 + ...``: the
+    same number, to the bit and a zero's sign included, as ``sum(map(mul, row, x))``."""
+    from operator import mul
+
+    from tcu.controllers.core import _dot
+
+    x = data.draw(st.lists(st.floats(-1e6, 1e6, allow_subnormal=False), min_size=len(row), max_size=len(row)))
+    names = [f"x{i}" for i in range(len(row))]
+    written = eval(_dot(row, names), {}, dict(zip(names, x, strict=True)))
+    loop = sum(map(mul, row, x))
+    assert written == loop and math.copysign(1.0, written) == math.copysign(1.0, loop)
+
+
 def _inputs(steps: int, seed: int):
     """Speeds around a held slip with noise, target steps, an engine torque that ramps and drops out."""
     rng = random.Random(seed)

@@ -115,12 +115,12 @@ def _floats(a: FloatArray | Sequence[float]) -> list[float]:
 
 def _dot(row: Sequence[float | str], names: Sequence[str]) -> str:
     """Source of ``sum(map(mul, row, values))`` unrolled, the coefficients as exact float literals (or
-    the names of variables holding them): the same products summed in the same order (``0 + a`` is
-    ``a``), so the same number to the bit."""
+    the names of variables holding them): the same products added in the same order to the same start,
+    0.0 (``sum`` of floats accumulates from 0.0), so the same number to the bit, a zero's sign included."""
     if not row:
         return "0"
     terms = (f"{c if isinstance(c, str) else repr(float(c))} * {v}" for c, v in zip(row, names, strict=True))
-    return "(" + " + ".join(terms) + ")"
+    return "(0.0 + " + " + ".join(terms) + ")"
 
 
 def _vars(prefix: str, n: int) -> list[str]:
