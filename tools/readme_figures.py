@@ -81,7 +81,8 @@ def _with_adaptation(learn: bool) -> type:
 def tipin_weak_clutch() -> None:
     """The tip-in on a 30 %-weak clutch: on the first drive (the slope is not identifiable in a held slip,
     only the level is learned before the event), from the calibration a previous drive with a tip-in and a
-    tip-out stored, and without adaptation; and the same tip-in over 0.8 s from the stored calibration."""
+    tip-out stored, and without adaptation; the same tip-in over 0.8 s from the stored calibration; and on
+    the nominal clutch, with and without the ECM's lag on ENGINE_TORQUE (what the latency costs)."""
     import tcc_tools.runner as runner
 
     print("## tip-in 30 N m / 0.2 s at 4 s, clutch 30 % weak from t = 0 (hold, seed 0): 5 Hz LP peak, RPM")
@@ -109,6 +110,19 @@ def tipin_weak_clutch() -> None:
             f"{after['event_peak_dev_lp_rpm']:.1f} (gain {100 * (cal.torque_per_pa / NOMINAL_GAIN - 1):+.0f} %, "
             f"kiss {cal.kiss_pa / 1e3:.1f} kPa), without adaptation {off['event_peak_dev_lp_rpm']:.1f}; "
             f"over 0.8 s from the stored calibration {ramp['event_peak_dev_lp_rpm']:.1f}"
+        )
+    print("## the same tip-in on the nominal clutch: with ENGINE_TORQUE's ECM lag, and reported without it")
+    emulator = runner.EmulatorCore
+    for c in CONTROLLERS:
+        lagged = run_closed_loop(RunSpec(controller=c, scenario="hold", disturbances=("tipin",))).metrics
+        runner.EmulatorCore = _ecm_lag(0.0)  # type: ignore[misc]
+        try:
+            prompt = run_closed_loop(RunSpec(controller=c, scenario="hold", disturbances=("tipin",))).metrics
+        finally:
+            runner.EmulatorCore = emulator  # type: ignore[misc]
+        print(
+            f"{c:6s} nominal clutch {lagged['event_peak_dev_lp_rpm']:.1f}, "
+            f"ENGINE_TORQUE without the ECM lag {prompt['event_peak_dev_lp_rpm']:.1f}"
         )
 
 
