@@ -7,7 +7,8 @@ Sections: the loop margins of every design; the steady hold's low-passed error s
 band and the control band (why a 0.5 RPM target is out of reach for the metric as defined); the
 tip-in with a 30 %-weak clutch on the first drive, from a stored calibration and without learning;
 an unknown load against the same load reported at once; the lock-up budget of the unknown-torque
-events (how much of the slip's dip lies above every loop's crossover); the tipout recovery; the summary of the
+events (how much of the slip's dip lies above every loop's crossover); the measurement issue #13 opened
+with, on the project's K-factor plant; the tipout recovery; the summary of the
 physical-disturbance study per condition and controller.
 """
 
@@ -192,6 +193,37 @@ def lockup_budget() -> None:
             )
 
 
+def supplier_table() -> None:
+    """The measurement issue #13 opened with (an outside K-factor plant, the thesis slip profile 50 -> 40
+    -> 25 RPM, no event; tracking RMS of the 5 Hz low-passed error from take-over + 2 s, per gas pulse
+    ratio), repeated on the project's K-factor plant with its engine's gas pulse ratio set."""
+    import dataclasses
+
+    import plant_emulator.kfactor as kfactor
+
+    print("## thesis profile on the K-factor plant (seeds 0-1): 5 Hz LP RMS from take-over + 2 s, RPM")
+    base = kfactor.PARAMS
+    try:
+        for ratio in (0.3, 0.6, 1.0):
+            kfactor.PARAMS = dataclasses.replace(base, engine=dataclasses.replace(base.engine, gas_pulse_ratio=ratio))
+            cells = []
+            for c in CONTROLLERS:
+                rms, lockups = [], 0
+                for seed in (0, 1):
+                    r = run_closed_loop(RunSpec(controller=c, scenario="thesis", plant="kfactor", seed=seed))
+                    d = r.data
+                    t = d["t"]
+                    start = int(np.flatnonzero(d["mode"] == 2)[0])
+                    lp = lowpass((d["pump_rpm"] - d["turbine_rpm"] - d["target_rpm"])[start:], t[start:])
+                    w = t[start:] >= t[start] + 2.0
+                    rms.append(float(np.sqrt(np.mean(lp[w] ** 2))))
+                    lockups += r.metrics["lockup_events"] + r.metrics["failsafe_entries"]
+                cells.append(f"{c} {np.mean(rms):.2f}" + (f" ({lockups} lock-ups/fail-safe)" if lockups else ""))
+            print(f"gas pulse ratio {ratio}: " + ", ".join(cells))
+    finally:
+        kfactor.PARAMS = base
+
+
 def tipout() -> None:
     print("## tipout scenario (10 %, seed 0): slip (50 ms mean) back within 20 RPM of target after the tip-in")
     for c in CONTROLLERS:
@@ -247,7 +279,9 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--study", metavar="CSV", help="summarise a physical-study results.csv too")
     p.add_argument(
-        "--only", choices=("margins", "steady", "tipin", "unknown", "lockup", "tipout", "study"), help="one section"
+        "--only",
+        choices=("margins", "steady", "tipin", "unknown", "lockup", "supplier", "tipout", "study"),
+        help="one section",
     )
     args = p.parse_args(argv)
     sections = {
@@ -256,6 +290,7 @@ def main(argv: list[str] | None = None) -> int:
         "tipin": tipin_weak_clutch,
         "unknown": unknown_against_told,
         "lockup": lockup_budget,
+        "supplier": supplier_table,
         "tipout": tipout,
     }
     for name, fn in sections.items():
