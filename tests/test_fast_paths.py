@@ -12,7 +12,7 @@ from tcc_shared.contract.codec import _generate_range_check
 
 
 def _loop_in_range(spec, values):
-    """The range check as a loop over the DBC's ranges (what the receiver did before it was generated)."""
+    """The range check as a plain loop over the DBC's ranges: the reference the generated check must match."""
     for sig, (lo, hi) in spec.ranges.items():
         v = values[sig]
         if not (lo <= v <= hi):
@@ -85,7 +85,7 @@ def test_generated_reader_equals_unpack(contract, data):
 
 def test_recorder_rows_equal_a_field_walking_decode(contract, tmp_path):
     """A closed-loop run's frames through the recorder, and through its general path with cantools
-    decoding every frame (the recorder's code before its generated readers): the same rows."""
+    decoding every frame (the reference its generated readers must match): the same rows."""
     from tcc_tools.recorder import Recorder
     from tcc_tools.runner import RunSpec, run_closed_loop
     from tcc_tools.trace import read_log

@@ -19,6 +19,7 @@ import csv
 import math
 import sys
 from collections import defaultdict
+from unittest.mock import patch
 
 import numpy as np
 
@@ -43,17 +44,21 @@ def margins() -> None:
         )
 
 
+def _lp_error_after_entry(d: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """The 5 Hz low-passed slip error from the TCU's first SLIP tick on, and the mask of its samples from
+    2 s after that entry (the metric set's steady window, without its end at an event)."""
+    t = d["t"]
+    start = int(np.flatnonzero(d["mode"] == 2)[0])
+    lp = lowpass((d["pump_rpm"] - d["turbine_rpm"] - d["target_rpm"])[start:], t[start:])
+    return lp, t[start:] >= t[start] + 2.0
+
+
 def steady_floor() -> None:
     """Steady hold, no event: how much of the 5 Hz low-passed error is firing ripple let through."""
     print("## steady hold (scenario hold, no event, seed 0): 5 Hz LP error from 2 s after entry to 8 s")
     for c in CONTROLLERS:
         r = run_closed_loop(RunSpec(controller=c, scenario="hold"))
-        d = r.data
-        t = d["t"]
-        err = d["pump_rpm"] - d["turbine_rpm"] - d["target_rpm"]
-        start = int(np.flatnonzero(d["mode"] == 2)[0])
-        lp = lowpass(err[start:], t[start:])
-        w = t[start:] >= t[start] + 2.0
+        lp, w = _lp_error_after_entry(r.data)
         x = lp[w] - lp[w].mean()
         spec = np.fft.rfft(x)
         f = np.fft.rfftfreq(len(x), 1e-3)
@@ -87,7 +92,6 @@ def tipin_weak_clutch() -> None:
     import tcc_tools.runner as runner
 
     print("## tip-in 30 N m / 0.2 s at 4 s, clutch 30 % weak from t = 0 (hold, seed 0): 5 Hz LP peak, RPM")
-    base = runner.TcuCore
     weak = "friction:start=0,end=0.001,scale=0.7"
     events = (weak, "tipin")
     for c in CONTROLLERS:
@@ -101,11 +105,8 @@ def tipin_weak_clutch() -> None:
         after = run_closed_loop(RunSpec(controller=c, scenario="hold", disturbances=events, calibration=cal)).metrics
         slow = (weak, "tipin:rise=0.8")
         ramp = run_closed_loop(RunSpec(controller=c, scenario="hold", disturbances=slow, calibration=cal)).metrics
-        runner.TcuCore = _with_adaptation(False)  # type: ignore[misc]
-        try:
+        with patch.object(runner, "TcuCore", _with_adaptation(False)):
             off = run_closed_loop(RunSpec(controller=c, scenario="hold", disturbances=events)).metrics
-        finally:
-            runner.TcuCore = base  # type: ignore[misc]
         print(
             f"{c:6s} first drive {first['event_peak_dev_lp_rpm']:.1f}, from the stored calibration "
             f"{after['event_peak_dev_lp_rpm']:.1f} (gain {100 * (cal.torque_per_pa / NOMINAL_GAIN - 1):+.0f} %, "
@@ -113,14 +114,10 @@ def tipin_weak_clutch() -> None:
             f"over 0.8 s from the stored calibration {ramp['event_peak_dev_lp_rpm']:.1f}"
         )
     print("## the same tip-in on the nominal clutch: with ENGINE_TORQUE's ECM lag, and reported without it")
-    emulator = runner.EmulatorCore
     for c in CONTROLLERS:
         lagged = run_closed_loop(RunSpec(controller=c, scenario="hold", disturbances=("tipin",))).metrics
-        runner.EmulatorCore = _ecm_lag(0.0)  # type: ignore[misc]
-        try:
+        with patch.object(runner, "EmulatorCore", _ecm_lag(0.0)):
             prompt = run_closed_loop(RunSpec(controller=c, scenario="hold", disturbances=("tipin",))).metrics
-        finally:
-            runner.EmulatorCore = emulator  # type: ignore[misc]
         print(
             f"{c:6s} nominal clutch {lagged['event_peak_dev_lp_rpm']:.1f}, "
             f"ENGINE_TORQUE without the ECM lag {prompt['event_peak_dev_lp_rpm']:.1f}"
@@ -146,16 +143,12 @@ def unknown_against_told() -> None:
     import tcc_tools.runner as runner
 
     print("## unknown 15 N m load vs the same change reported at once (hold, seed 0): 5 Hz LP / raw peak, RPM")
-    base = runner.EmulatorCore
     for c in CONTROLLERS:
         unknown = run_closed_loop(RunSpec(controller=c, scenario="hold", disturbances=("accessory",))).metrics
-        runner.EmulatorCore = _ecm_lag(0.0)  # type: ignore[misc]
-        try:
+        with patch.object(runner, "EmulatorCore", _ecm_lag(0.0)):
             told = run_closed_loop(
                 RunSpec(controller=c, scenario="hold", disturbances=("tipout:delta=-15,rise=0.02",))
             ).metrics
-        finally:
-            runner.EmulatorCore = base  # type: ignore[misc]
         print(
             f"{c:6s} unknown {unknown['event_peak_dev_lp_rpm']:.1f} / {unknown['event_peak_dev_rpm']:.1f}, "
             f"told {told['event_peak_dev_lp_rpm']:.1f} / {told['event_peak_dev_rpm']:.1f}"
@@ -203,25 +196,19 @@ def supplier_table() -> None:
 
     print("## thesis profile on the K-factor plant (seeds 0-1): 5 Hz LP RMS from take-over + 2 s, RPM")
     base = kfactor.PARAMS
-    try:
-        for ratio in (0.3, 0.6, 1.0):
-            kfactor.PARAMS = dataclasses.replace(base, engine=dataclasses.replace(base.engine, gas_pulse_ratio=ratio))
-            cells = []
+    for ratio in (0.3, 0.6, 1.0):
+        engine = dataclasses.replace(base.engine, gas_pulse_ratio=ratio)
+        cells = []
+        with patch.object(kfactor, "PARAMS", dataclasses.replace(base, engine=engine)):
             for c in CONTROLLERS:
                 rms, lockups = [], 0
                 for seed in (0, 1):
                     r = run_closed_loop(RunSpec(controller=c, scenario="thesis", plant="kfactor", seed=seed))
-                    d = r.data
-                    t = d["t"]
-                    start = int(np.flatnonzero(d["mode"] == 2)[0])
-                    lp = lowpass((d["pump_rpm"] - d["turbine_rpm"] - d["target_rpm"])[start:], t[start:])
-                    w = t[start:] >= t[start] + 2.0
+                    lp, w = _lp_error_after_entry(r.data)
                     rms.append(float(np.sqrt(np.mean(lp[w] ** 2))))
                     lockups += r.metrics["lockup_events"] + r.metrics["failsafe_entries"]
                 cells.append(f"{c} {np.mean(rms):.2f}" + (f" ({lockups} lock-ups/fail-safe)" if lockups else ""))
-            print(f"gas pulse ratio {ratio}: " + ", ".join(cells))
-    finally:
-        kfactor.PARAMS = base
+        print(f"gas pulse ratio {ratio}: " + ", ".join(cells))
 
 
 def tipout() -> None:

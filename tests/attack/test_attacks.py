@@ -199,9 +199,8 @@ def test_forged_ramp_without_secoc_is_caught_by_the_residual_monitor():
     """E2E accepts every forged frame; the residual monitor (on by default) flags the speeds the model
     cannot explain: IMPLAUSIBLE_SENSOR within 0.6 s of the ramp's onset (the figure: BENCHMARKS.md,
     "Residual calibration"), latched, so the TCU stays in FAIL_SAFE and does not re-engage into the forged
-    speeds.  The forged ramp alone is a gentle braking's size (-200 RPM/s on 12.3 kg m^2, ~260 N m): the
-    monitor sees the clutch's lock-up it causes, so this detection does not meet the 80 ms FTTI; SecOC
-    does."""
+    speeds.  The ramp alone looks like gentle braking; what the monitor can tell apart is the clutch
+    lock-up it leads to, too late for the 80 ms FTTI, which SecOC meets."""
     res = run("forge-ramp", scenario="cruise", duration=8.5)
     m, tcu = res.metrics, res.tcu
     t, mode, p = res.data["t"], res.data["mode"], res.data["pressure_cmd_kpa"]
