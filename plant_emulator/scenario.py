@@ -149,7 +149,7 @@ class Scenario:
         )
 
 
-BUILTIN = ("thesis", "cruise", "step", "tipout", "hold")
+BUILTIN = ("thesis", "cruise", "step", "tipout", "hold", "low_rpm")
 
 ENGINE_TORQUE_RANGE = (-300.0, 800.0)
 """N·m: an engine's mean torque in a scenario, from overrun drag to well above a passenger-car peak (the

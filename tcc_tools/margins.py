@@ -42,12 +42,19 @@ class Margins:
     """At the lowest frequency where the phase of L crosses -180 deg (inf: never)."""
 
 
-def _impulse_responses(name: str, nominal: NominalModel, config: ControllerConfig, n: int) -> dict[str, np.ndarray]:
+DESIGN_PUMP_RPM = 1450.0
+"""The operating point the designs are checked at: pump speed, RPM (40 RPM of slip, 80 N·m)."""
+
+
+def _impulse_responses(
+    name: str, nominal: NominalModel, config: ControllerConfig, n: int, pump_rpm: float = DESIGN_PUMP_RPM
+) -> dict[str, np.ndarray]:
     """Responses of the commanded clutch torque (N·m) to a unit impulse on each measured speed (rad/s),
-    from a settled state: the whole controller, its actuator model and output stage included."""
+    from a settled state at ``pump_rpm``: the whole controller, its actuator model, firing notch and output
+    stage included."""
     ctrl = make_slip_controller(name, nominal, dataclasses.replace(config, adaptation=False))
     rpm = math.pi / 30.0
-    wp, wt, te, target = 1450.0 * rpm, 1410.0 * rpm, 80.0, 40.0 * rpm
+    wp, wt, te, target = pump_rpm * rpm, (pump_rpm - 40.0) * rpm, 80.0, 40.0 * rpm
     ctrl.reset(wp, wt, ctrl.stage.torque_to_pressure(60.0), te)
     for _ in range(3000):  # estimators to their steady gains, the loop held open at the operating point
         ctrl.step(wp, wt, target, te, TICK)
@@ -108,13 +115,15 @@ def loop_frequency_response(
     config: ControllerConfig | None = None,
     omegas: np.ndarray | None = None,
     samples: int = 3000,
+    pump_rpm: float = DESIGN_PUMP_RPM,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """``(omega, L(e^{j omega T}))`` of controller ``name`` on the nominal model (see the module doc)."""
+    """``(omega, L(e^{j omega T}))`` of controller ``name`` on the nominal model (see the module doc), the
+    controller settled at ``pump_rpm`` (the model itself is the same at every speed)."""
     nominal = nominal or NominalModel()
     config = config or ControllerConfig()
     w = np.logspace(0, math.log10(0.95 * math.pi / TICK), 400) if omegas is None else omegas
     z = np.exp(1j * w * TICK)
-    h = _impulse_responses(name, nominal, config, samples)
+    h = _impulse_responses(name, nominal, config, samples, pump_rpm)
     Ac, Bc, Cc = compliant_model(nominal)
     Ad, Bd = discretize(Ac, Bc, TICK)
     act = nominal.actuator
@@ -129,8 +138,13 @@ def loop_frequency_response(
     return w, L
 
 
-def margins(name: str, nominal: NominalModel | None = None, config: ControllerConfig | None = None) -> Margins:
-    w, L = loop_frequency_response(name, nominal, config)
+def margins(
+    name: str,
+    nominal: NominalModel | None = None,
+    config: ControllerConfig | None = None,
+    pump_rpm: float = DESIGN_PUMP_RPM,
+) -> Margins:
+    w, L = loop_frequency_response(name, nominal, config, pump_rpm=pump_rpm)
     mag = np.abs(L)
     phase = np.unwrap(np.angle(L))
     # bring the low-frequency phase into (-360, 0]
@@ -151,8 +165,21 @@ def margins(name: str, nominal: NominalModel | None = None, config: ControllerCo
     return Margins(name, wc, pm, gm)
 
 
-def margin_table(config: ControllerConfig | None = None) -> list[Margins]:
-    return [margins(c, config=config) for c in CONTROLLERS]
+def margin_table(config: ControllerConfig | None = None, pump_rpm: float = DESIGN_PUMP_RPM) -> list[Margins]:
+    return [margins(c, config=config, pump_rpm=pump_rpm) for c in CONTROLLERS]
+
+
+def sensitivity(
+    name: str,
+    frequencies_hz: np.ndarray,
+    config: ControllerConfig | None = None,
+    pump_rpm: float = DESIGN_PUMP_RPM,
+) -> np.ndarray:
+    """``|S| = 1 / |1 + L|`` at ``frequencies_hz``: how much the loop multiplies a speed disturbance there
+    (> 1: the loop adds to it).  The engine's firing line is such a disturbance."""
+    omegas = 2.0 * math.pi * np.asarray(frequencies_hz)
+    _, L = loop_frequency_response(name, config=config, omegas=omegas, pump_rpm=pump_rpm)
+    return np.asarray(1.0 / np.abs(1.0 + L), dtype=float)
 
 
 PM_TARGET = 45.0

@@ -171,12 +171,28 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def cmd_margins(args: argparse.Namespace) -> int:
-    from tcc_tools.margins import GM_TARGET, KNOBS, PM_RULE, PM_TARGET, design_bandwidth, margins
+    import numpy as np
 
-    print("controller  crossover rad/s  phase margin deg  gain margin dB   (nominal model + actuator + driveline)")
+    from tcc_tools.margins import GM_TARGET, KNOBS, PM_RULE, PM_TARGET, design_bandwidth, margins, sensitivity
+    from tcu.controllers.slip import ControllerConfig
+
+    rpm = args.pump_rpm
+    if not (math.isfinite(rpm) and 300.0 <= rpm <= 7000.0):
+        raise ConfigError(f"--pump-rpm must be within 300..7000 RPM, got {rpm:g}")
+    f_fire = ControllerConfig().firings_per_rev * rpm / 60.0
+    grid = np.append(np.linspace(1.0, 150.0, 450), f_fire)
+    print(
+        f"at {rpm:g} RPM (firing {f_fire:.1f} Hz); nominal model + actuator + driveline\n"
+        "controller  crossover rad/s  phase margin deg  gain margin dB  peak |S| (Hz)  |S| at firing"
+    )
     for name in CONTROLLERS:
-        m = margins(name)
-        print(f"{name:<11} {m.crossover_rad_s:>15.1f} {m.phase_margin_deg:>17.1f} {m.gain_margin_db:>14.1f}")
+        m = margins(name, pump_rpm=rpm)
+        s = sensitivity(name, grid, pump_rpm=rpm)
+        i = int(np.argmax(s[:-1]))
+        print(
+            f"{name:<11} {m.crossover_rad_s:>15.1f} {m.phase_margin_deg:>17.1f} {m.gain_margin_db:>15.1f}"
+            f" {s[i]:>8.2f} ({grid[i]:4.1f}) {s[-1]:>13.2f}"
+        )
     if args.design:
         print(f"design rule: the fastest loop with >= {GM_TARGET:g} dB and >= {PM_TARGET:g} deg (DA-DOPC: gain only)")
         for design in KNOBS:
@@ -269,7 +285,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--seed", type=int, default=0, help="seeds the disturbance, sensor noise and mismatch")
     r.add_argument("--duration", type=float, help="seconds (default: the scenario's)")
     r.add_argument(
-        "--scenario", default="thesis", help="a built-in name (thesis, cruise, step, tipout, hold) or a JSON file"
+        "--scenario",
+        default="thesis",
+        help="a built-in name (thesis, cruise, step, tipout, hold, low_rpm) or a JSON file",
     )
     r.add_argument(
         "--mismatch", type=float, default=0.0, metavar="PCT", help="scale each plant parameter by 1 + U(-PCT, PCT)/100"
@@ -329,6 +347,13 @@ def build_parser() -> argparse.ArgumentParser:
     ps.set_defaults(func=cmd_sweep)
     mg = sub.add_parser("margins", help="each controller's loop bandwidth and margins on the nominal model")
     mg.add_argument("--design", action="store_true", help="re-run the design rule the defaults come from")
+    mg.add_argument(
+        "--pump-rpm",
+        type=float,
+        default=1450.0,
+        metavar="RPM",
+        help="operating pump speed (default 1450: the design's)",
+    )
     mg.set_defaults(func=cmd_margins)
     d = sub.add_parser("disturbances", help="list the physical disturbances with units and ranges")
     d.add_argument("--list", action="store_true", help="the default; kept for the documented spelling")

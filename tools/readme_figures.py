@@ -8,7 +8,8 @@ band and the control band (why a 0.5 RPM target is out of reach for the metric a
 tip-in with a 30 %-weak clutch on the first drive, from a stored calibration and without learning;
 an unknown load against the same load reported at once; the lock-up budget of the unknown-torque
 events (how much of the slip's dip lies above every loop's crossover); the measurement issue #13 opened
-with, on the project's K-factor plant; the tipout recovery; the summary of the
+with, on the project's K-factor plant; the tipout recovery; the firing notch at low engine speed; the
+summary of the
 physical-disturbance study per condition and controller.
 """
 
@@ -228,6 +229,48 @@ def tipout() -> None:
         )
 
 
+def low_rpm() -> None:
+    """The firing notch: a held slip at ~690 RPM (``low_rpm``), each controller with and without it, and the
+    nominal loops' sensitivity there."""
+    import dataclasses
+
+    import tcu.service as service
+    from tcc_tools.margins import sensitivity
+    from tcu.controllers.slip import ControllerConfig
+
+    original = service.make_slip_controller
+
+    def without(name, nominal=None, config=None, calibration=None):  # type: ignore[no-untyped-def]
+        cfg = dataclasses.replace(config or ControllerConfig(), firing_notch_max_hz=0.0)
+        return original(name, nominal, cfg, calibration)
+
+    print("## low_rpm scenario (engine ~690 RPM, firing ~23 Hz): without -> with the firing notch")
+    print("   lock-ups, 5 Hz LP steady RMS and mean (RPM); nominal seed 0, A/C load at 4 s, mismatch30 seeds 1-3")
+    off = ControllerConfig(firing_notch_max_hz=0.0)
+    f = np.linspace(1.0, 150.0, 450)
+    for c in CONTROLLERS:
+        cells = []
+        for label, spec in (
+            ("nominal", RunSpec(controller=c, scenario="low_rpm")),
+            ("A/C", RunSpec(controller=c, scenario="low_rpm", disturbances=("accessory",))),
+            *((f"mm30 s{k}", RunSpec(controller=c, scenario="low_rpm", mismatch_pct=30.0, seed=k)) for k in (1, 2, 3)),
+        ):
+            with patch.object(service, "make_slip_controller", without):
+                m0 = run_closed_loop(spec).metrics
+            m1 = run_closed_loop(spec).metrics
+            cells.append(
+                f"{label} {m0['lockup_events']}->{m1['lockup_events']} "
+                f"{m0['steady_rms_lp_rpm']:.2f}->{m1['steady_rms_lp_rpm']:.2f} "
+                f"({m0['steady_mean_rpm']:+.2f}->{m1['steady_mean_rpm']:+.2f})"
+            )
+        s0 = sensitivity(c, np.append(f, 23.0), config=off, pump_rpm=690.0)
+        s1 = sensitivity(c, np.append(f, 23.0), pump_rpm=690.0)
+        print(
+            f"{c:6s} |S| at 23 Hz {s0[-1]:.2f}->{s1[-1]:.2f}, peak {s0[:-1].max():.2f}->{s1[:-1].max():.2f}; "
+            + "; ".join(cells)
+        )
+
+
 def study(path: str) -> None:
     with open(path) as fh:
         rows = list(csv.DictReader(fh))
@@ -267,7 +310,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--study", metavar="CSV", help="summarise a physical-study results.csv too")
     p.add_argument(
         "--only",
-        choices=("margins", "steady", "tipin", "unknown", "lockup", "supplier", "tipout", "study"),
+        choices=("margins", "steady", "tipin", "unknown", "lockup", "supplier", "tipout", "low_rpm", "study"),
         help="one section",
     )
     args = p.parse_args(argv)
@@ -279,6 +322,7 @@ def main(argv: list[str] | None = None) -> int:
         "lockup": lockup_budget,
         "supplier": supplier_table,
         "tipout": tipout,
+        "low_rpm": low_rpm,
     }
     for name, fn in sections.items():
         if args.only in (None, name):

@@ -35,6 +35,7 @@ from tcu.controllers.adaptation import Calibration, ClutchAdaptation
 from tcu.controllers.core import DDobcCore, DopcCore, IDobcCore, PiCore
 from tcu.controllers.design import Cancellation
 from tcu.controllers.estimators import EstimatorKind
+from tcu.controllers.firing import FiringNotch
 from tcu.controllers.output_stage import OutputStage
 from tcu.faults import Fault
 
@@ -116,6 +117,15 @@ class ControllerConfig:
     bumpless_calibration: bool = True
     """Hand a learned level of the clutch line to the loop at the next engagement, without a pressure step
     (:class:`SlipController`); False: apply it at once."""
+    firings_per_rev: float = 2.0
+    """Firings per crank revolution of the engine the TCU is calibrated for (4 cylinders: 2): the firing
+    notch's frequency (:class:`tcu.controllers.firing.FiringNotch`)."""
+    firing_notch_full_hz: float = 24.0
+    """Hz: the firing notch acts at full depth up to this firing frequency ..."""
+    firing_notch_max_hz: float = 28.0
+    """... and fades out linearly to none at this one (0 disables the notch)."""
+    firing_notch_q: float = 1.0
+    """Quality factor of the firing notch."""
     kernels: bool = True
     """Run the cores' plain-float kernels (``step_floats``) in the 1 ms loop; ``False`` runs their numpy
     reference (``step`` on arrays).  They agree to rounding (``tests/test_controller_kernels.py``)."""
@@ -142,6 +152,17 @@ class ControllerConfig:
             raise ConfigError("controller config: cancellation must be 'steady' or 'pinv'")
         if self.estimator not in ("rls", "lms"):
             raise ConfigError("controller config: estimator must be 'rls' or 'lms'")
+        if not (math.isfinite(self.firings_per_rev) and 0.5 <= self.firings_per_rev <= 8.0):
+            raise ConfigError("controller config: firings_per_rev must be within 0.5..8 (cylinders / 2)")
+        if self.firing_notch_max_hz != 0 and not (
+            math.isfinite(self.firing_notch_max_hz) and 10.0 < self.firing_notch_full_hz <= self.firing_notch_max_hz
+        ):
+            raise ConfigError(
+                "controller config: the firing notch needs 10 Hz < firing_notch_full_hz <= firing_notch_max_hz"
+                " (firing_notch_max_hz = 0: off)"
+            )
+        if not (math.isfinite(self.firing_notch_q) and 0.3 <= self.firing_notch_q <= 20.0):
+            raise ConfigError("controller config: firing_notch_q must be within 0.3..20")
 
 
 PHYSICAL_W: FloatArray = np.array([[1.0, 0.0], [0.0, 1.0], [0.0, 0.0]])
@@ -259,6 +280,8 @@ class SlipController:
     """Lead on the torque request against the actuator's lag."""
     bumpless_calibration: bool = True
     """Hand a learned level to the loop at the next reset (see above); False: at once."""
+    notch: FiringNotch | None = None
+    """Engine-order notch on the measured speeds, ahead of everything else (None: the speeds as measured)."""
     handover_torque: float = 0.0
     """``b``, N·m: the level learned since the last reset, not yet handed to the core -- the sum of each
     update's change of the line's torque at the adaptation's operating pressure."""
@@ -292,6 +315,8 @@ class SlipController:
         if self.lead is not None:
             self.lead.reset(self._applied)
         self._limit = 0
+        if self.notch is not None:
+            self.notch.reset(omega_p, omega_t)
         if math.isfinite(engine_torque):
             self._te = engine_torque
         self._te_sample, self._te_slope, self._te_age = math.nan, 0.0, 0.0
@@ -353,6 +378,8 @@ class SlipController:
         try:
             if not (math.isfinite(omega_p) and math.isfinite(omega_t) and math.isfinite(slip_target) and dt > 0):
                 raise FloatingPointError
+            if self.notch is not None:
+                omega_p, omega_t = self.notch.step(omega_p, omega_t, dt)
             te_valid = math.isfinite(engine_torque)
             if te_valid:
                 self._te = engine_torque
@@ -461,4 +488,9 @@ def make_slip_controller(
         ff_gain=ff_gain,
         lead=ActuatorLead(act.time_constant, cfg.actuator_lead) if cfg.actuator_lead < 1.0 else None,
         bumpless_calibration=cfg.bumpless_calibration,
+        notch=(
+            FiringNotch(cfg.firings_per_rev, cfg.firing_notch_q, cfg.firing_notch_full_hz, cfg.firing_notch_max_hz)
+            if cfg.firing_notch_max_hz > 0
+            else None
+        ),
     )
