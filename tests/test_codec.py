@@ -266,3 +266,20 @@ def test_packed_layout_refuses_what_it_cannot_represent(tmp_path):
     assert layout is not None and layout.decode(b"\x0f") == {"S": -1}
     with pytest.raises(ValueError, match="does not fit"):
         layout.encode({"S": 8})
+
+
+def test_the_repository_dbc_is_the_packaged_contract():
+    """``dbc/tcc.dbc`` (what the README's cantools and SavvyCAN commands open) is the file the package ships
+    and loads: one contract, two paths."""
+    from pathlib import Path
+
+    import cantools
+
+    import tcc_shared.contract
+
+    repo_dbc = Path(__file__).resolve().parents[1] / "dbc" / "tcc.dbc"
+    packaged = Path(tcc_shared.contract.__file__).parent / "dbc" / "tcc.dbc"
+    assert repo_dbc.is_file(), f"{repo_dbc} does not resolve"
+    assert repo_dbc.read_bytes() == packaged.read_bytes()
+    names = {m.name for m in cantools.database.load_file(str(repo_dbc)).messages}
+    assert {"SPEED_SENSORS", "TCU_STATUS", "TCC_COMMAND"} <= names
