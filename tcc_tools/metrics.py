@@ -9,7 +9,10 @@ Phase: from 1 s after the TCU first reports SLIP to the end of the record.  Defi
   tracking without the firing ripple that slip mode is meant to absorb in the converter;
 * ``isolation_ratio`` -- RMS of turbine speed minus its 5 Hz low-pass over the same for pump speed: how
   much of the engine ripple reaches the driveline (1 = none absorbed, locked clutch);
-* ``min_slip_rpm``, ``pressure_max_kpa`` (commanded, whole record).
+* ``min_slip_rpm``, ``pressure_max_kpa`` (commanded, whole record);
+* ``clutch_energy_kj`` (whole record) -- the heat the slipping clutch took, the integral of the true
+  clutch torque times the true slip (NaN without truth torques): the price of the isolation a larger
+  slip buys.
 
 :class:`SlipMetrics` is a one-pass accumulator with constant memory, so ``tcc-trace inspect`` streams
 10^6-frame logs through it; :func:`slip_metrics` feeds recorded arrays through the same code.
@@ -91,10 +94,23 @@ class SlipMetrics:
         self._coupled_time = 0.0
         self._rip_p = 0.0
         self._rip_t = 0.0
+        self._energy = math.nan
 
-    def add(self, t: float, pump: float, turbine: float, target: float, mode: float, pressure: float) -> None:
+    def add(
+        self,
+        t: float,
+        pump: float,
+        turbine: float,
+        target: float,
+        mode: float,
+        pressure: float,
+        clutch_torque: float = math.nan,
+    ) -> None:
         dt = 0.0 if self._last_t != self._last_t else t - self._last_t
         self._last_t = t
+        if clutch_torque == clutch_torque:  # J: |T_c (omega_p - omega_t)| dt
+            heat = abs(clutch_torque * (pump - turbine)) * (math.pi / 30.0) * dt
+            self._energy = heat if self._energy != self._energy else self._energy + heat
         if pressure == pressure:
             self.pressure_max = max(self.pressure_max, pressure)
         wp_lp = self._wp_lp.step(pump, t)
@@ -129,6 +145,7 @@ class SlipMetrics:
         out: dict[str, Any] = {
             "engaged_at_s": self.engaged_at,
             "pressure_max_kpa": self.pressure_max if self.pressure_max > -math.inf else math.nan,
+            "clutch_energy_kj": self._energy / 1e3,
         }
         n = self._n
         if n == 0:
@@ -150,7 +167,8 @@ class SlipMetrics:
 def slip_metrics(data: dict[str, np.ndarray]) -> dict[str, Any]:
     """Metric set from recorder arrays (RPM, kPa, s)."""
     acc = SlipMetrics()
-    cols = [data[k].tolist() for k in ("t", "pump_rpm", "turbine_rpm", "target_rpm", "mode", "pressure_cmd_kpa")]
+    keys = ("t", "pump_rpm", "turbine_rpm", "target_rpm", "mode", "pressure_cmd_kpa", "clutch_torque_nm")
+    cols = [data[k].tolist() if k in data else [math.nan] * len(data["t"]) for k in keys]
     for row in zip(*cols, strict=True):
         acc.add(*row)
     return acc.result()

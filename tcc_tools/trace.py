@@ -534,7 +534,15 @@ class Inspector:
             self._metrics_channel = name
         if name == self._metrics_channel and self._rec.feed(msg):
             r = self._rec.latest
-            self.metrics.add(r["t"], r["pump_rpm"], r["turbine_rpm"], r["target_rpm"], r["mode"], r["pressure_cmd_kpa"])
+            self.metrics.add(
+                r["t"],
+                r["pump_rpm"],
+                r["turbine_rpm"],
+                r["target_rpm"],
+                r["mode"],
+                r["pressure_cmd_kpa"],
+                r["clutch_torque_nm"],
+            )
 
     def feed_all(self, frames: Iterable[can.Message]) -> None:
         for m in frames:

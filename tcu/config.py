@@ -15,6 +15,7 @@ from tcu.controllers.adaptation import Calibration
 from tcu.controllers.slip import CONTROLLERS, ControllerConfig
 from tcu.faults import Fault
 from tcu.plausibility import ResidualConfig
+from tcu.thermal import ThermalConfig
 
 
 @dataclass(frozen=True)
@@ -77,6 +78,9 @@ class TcuConfig:
     residual: ResidualConfig | None = field(default_factory=ResidualConfig)
     """Residual-based plausibility (:mod:`tcu.plausibility`), judged in SLIP; on by default, its bounds
     calibrated on the fault-free study (BENCHMARKS.md, "Reliability and security"); None: off."""
+    thermal: ThermalConfig | None = field(default_factory=ThermalConfig)
+    """Clutch thermal protection (:mod:`tcu.thermal`): the clutch opens while its estimated temperature
+    rise is above the limit (``CLUTCH_OVERLOAD``); None: off."""
 
     def __post_init__(self) -> None:
         if self.controller not in CONTROLLERS:  # a registered or MODULE:CLASS plug-in, or a one-line error
@@ -131,6 +135,8 @@ class TcuCounters:
     """Receive windows in which one of the TCU's receive IDs was flooded with rejected frames."""
     residual_alarms: int = 0
     """Samples whose model residual exceeded its bound (a subset of ``implausible_samples``)."""
+    clutch_overloads: int = 0
+    """Times the clutch thermal model opened the clutch (:mod:`tcu.thermal`)."""
 
     def count_failsafe(self, causes: Fault) -> None:
         """One fail-safe entry, by the fault flag(s) that caused it."""

@@ -1,5 +1,6 @@
-"""Fault flags of the TCU status frame: flag ``1 << i`` is the 1-bit signal ``TCU_STATUS.Fault<Name>`` at bit
-24 + i (:data:`FAULT_SIGNALS` names them; the DBC gives the positions)."""
+"""Fault flags of the TCU status frame: flag ``1 << i`` is the 1-bit signal ``TCU_STATUS.Fault<Name>``, at bit
+24 + i for the first eight and at bit 20 for ``CLUTCH_OVERLOAD`` (:data:`FAULT_SIGNALS` names them; the DBC
+gives the positions)."""
 
 import enum
 
@@ -24,6 +25,9 @@ class Fault(enum.IntFlag):
     """No valid tester request: slip control is not enabled."""
     OUTPUT_SATURATED = 128
     """The output stage clamped the last command."""
+    CLUTCH_OVERLOAD = 256
+    """The clutch's estimated temperature rise is above its limit: slip control is off (clutch open) until
+    it has cooled (:mod:`tcu.thermal`)."""
 
     # ``|`` and ``&`` of two flags, the 1 ms loop's commonest operations: the same members enum.Flag returns,
     # from the table of every combination instead of its per-call class lookup

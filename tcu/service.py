@@ -25,6 +25,7 @@ from tcu.frames import TcuFrames
 from tcu.handover import Handover
 from tcu.modes import ENGAGE, RELEASE, SLIP, START, TRIP, ModeMachine, TccState
 from tcu.rx_checks import Inputs
+from tcu.thermal import ClutchThermalModel
 
 __all__ = ["TccState", "TcuConfig", "TcuCore", "TcuCounters"]
 
@@ -54,6 +55,7 @@ class TcuCore:
         self.out = TcuFrames(contract, config.tick, self.controller, self.rx, config.secoc_keys)
         self.tx = self.out.tx
         self._actuator_timeout = contract.spec("TCC_COMMAND").timeout
+        self.thermal = ClutchThermalModel(config.thermal) if config.thermal is not None else None
         self.reset()
 
     def reset(self) -> None:
@@ -63,6 +65,8 @@ class TcuCore:
         self.modes.reset()
         self.handover.reset()
         self.controller.stage.reset(0.0)
+        if self.thermal is not None:
+            self.thermal.reset()
         self.counters = TcuCounters()
         self.faults = Fault.NONE
         self.pressure = 0.0
@@ -137,6 +141,14 @@ class TcuCore:
         faults |= self.faults & Fault.FOREIGN_COMMAND
         counters.flood_windows = self.rx.floods
         self.slip_target = target
+        thermal = self.thermal
+        if thermal is not None:
+            # the torque the clutch line gives at the pressure in force, at the measured slip: its heat
+            entries = thermal.overloads
+            if thermal.step(stage.capacity(self.pressure), inputs.omega_p - inputs.omega_t, dt):
+                faults |= Fault.CLUTCH_OVERLOAD
+                enabled = False
+            counters.clutch_overloads += thermal.overloads - entries
         causes = faults & FAILSAFE_CAUSES
         action = modes.step(now, bool(causes), enabled)
         drive = self.handover

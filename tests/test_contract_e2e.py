@@ -94,7 +94,8 @@ def test_each_fault_flag_is_a_one_bit_signal_with_a_value_table(contract):
     status = contract.spec("TCU_STATUS").message
     for i, (flag, name) in enumerate(FAULT_SIGNALS.items()):
         sig = status.get_signal_by_name(name)
-        assert flag == 1 << i and sig.start == 24 + i and sig.length == 1, name
+        start = 20 if flag is Fault.CLUTCH_OVERLOAD else 24 + i  # byte 3 was full: the ninth in the gap
+        assert flag == 1 << i and sig.start == start and sig.length == 1, name
         assert dict(sig.choices) == {0: "INACTIVE", 1: "ACTIVE"}, name
         assert sig.comment
     assert "FaultFlags" not in [s.name for s in status.signals]
