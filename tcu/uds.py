@@ -95,9 +95,14 @@ DTCS: dict[Fault, tuple[int, str]] = {
     Fault.CONTROLLER_NONFINITE: (0x060604, "P0606-04 control module processor: non-finite controller value"),
     Fault.BUS_ERROR: (0xC00188, "U0001-88 high-speed CAN bus: error frames / send failures (bus off)"),
     Fault.IMPLAUSIBLE_SENSOR: (0x071629, "P0716-29 input/turbine speed sensor range/performance: signal invalid"),
+    Fault.CLUTCH_OVERLOAD: (
+        0x27834B,
+        "P2783-4B torque converter temperature too high: lock-up clutch over temperature",
+    ),
 }
-"""One DTC (3-byte, SAE J2012 code + failure type byte) per fail-safe cause of :data:`FAILSAFE_CAUSES`."""
-assert sum(DTCS) == FAILSAFE_CAUSES  # one DTC per fail-safe cause
+"""One DTC (3-byte, SAE J2012 code + failure type byte) per fail-safe cause of :data:`FAILSAFE_CAUSES`, and
+one for the clutch thermal protection (set when it opens the clutch, not a fail-safe)."""
+assert sum(DTCS) == FAILSAFE_CAUSES | Fault.CLUTCH_OVERLOAD  # one DTC per fail-safe cause, and the overload
 
 SNAPSHOT_RECORD = 0x01
 SNAPSHOT_DIDS = (DID_TIME, DID_PUMP_SPEED, DID_TURBINE_SPEED, DID_PRESSURE, DID_STATE)
@@ -163,22 +168,31 @@ class DtcRecord:
 
 
 class DtcMemory:
-    """DTCs of the fail-safe causes.  :meth:`update` after every TCU tick records a fail-safe entry (a
-    counter step of ``core.counters.failsafe_entries``) with its causes and keeps testFailed in step with
-    the active fault flags."""
+    """DTCs of the fail-safe causes and of the clutch overload.  :meth:`update` after every TCU tick records
+    a fail-safe entry (a counter step of ``core.counters.failsafe_entries``) with its causes, an overload
+    (a step of ``core.counters.clutch_overloads``), and keeps testFailed in step with the active fault
+    flags."""
 
     def __init__(self) -> None:
         self.records = {flag: DtcRecord(code, flag, text) for flag, (code, text) in DTCS.items()}
         self.by_code = {r.code: r for r in self.records.values()}
 
     def update(
-        self, core: TcuCore, entries_before: int, pressure_before: float, state_before: TccState, now: float
+        self,
+        core: TcuCore,
+        entries_before: int,
+        pressure_before: float,
+        state_before: TccState,
+        now: float,
+        overloads_before: int | None = None,
     ) -> None:
         active = core.faults
         entered = core.counters.failsafe_entries > entries_before
+        overloaded = overloads_before is not None and core.counters.clutch_overloads > overloads_before
         snapshot = None
         for flag, rec in self.records.items():
-            if entered and active & flag:
+            hit = overloaded if flag is Fault.CLUTCH_OVERLOAD else entered
+            if hit and active & flag:
                 if snapshot is None:
                     snapshot = self._snapshot(core, pressure_before, state_before, now)
                 rec.status |= TEST_FAILED | TEST_FAILED_THIS_CYCLE | CONFIRMED | FAILED_SINCE_CLEAR
@@ -560,8 +574,9 @@ class DiagnosticTcu:
         server.poll(now)
         server.routine.apply(self._tester_state, now)
         entries, pressure, state = core.counters.failsafe_entries, core.pressure, core.state
+        overloads = core.counters.clutch_overloads
         frames: list[can.Message] = self.inner.tick(now)
-        server.dtcs.update(core, entries, pressure, state, now)
+        server.dtcs.update(core, entries, pressure, state, now, overloads)
         for data in link.poll(now):
             frames.append(_frame(self.response_id, data, now))
         return frames

@@ -429,3 +429,27 @@ def test_tcu_cli_uds_option_runs(capsys):
 
     assert build_parser().parse_args(["--uds"]).uds
     assert main(["-i", "virtual", "-c", "uds-cli-test", "--uds", "--no-tester", "--duration", "0.2"]) == 0
+
+
+def test_a_clutch_overload_sets_its_dtc_without_a_failsafe(contract):
+    """The thermal protection opening the clutch sets P2783-4B (testFailed while the clutch is hot,
+    confirmed after) and no fail-safe DTC.  A protection limit of 0.3 K makes the engagement's own heat
+    trip it."""
+    from tcu.thermal import ThermalConfig
+
+    loop = Loop(
+        contract,
+        tcu=TcuConfig(thermal=ThermalConfig(limit_k=0.3, reset_k=0.1)),
+        uds=UdsConfig(ignore_tester_request=True, s3_timeout=100.0),
+    )
+    loop.request([0x10, 0x03])
+    loop.request([0x31, 0x01, 0x03, 0x01])
+    loop.run(3.0)
+    assert loop.core.counters.clutch_overloads >= 1 and loop.core.counters.failsafe_entries == 0
+    code = DTCS[Fault.CLUTCH_OVERLOAD][0]
+    assert code == 0x27834B
+    listed = loop.request([0x19, 0x02, 0x08])  # confirmed DTCs
+    assert listed[:3] == bytes([0x59, 0x02, 0x2B])
+    entries = {int.from_bytes(listed[i : i + 3], "big"): listed[i + 3] for i in range(3, len(listed), 4)}
+    assert set(entries) == {code}
+    assert entries[code] & 0x08
