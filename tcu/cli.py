@@ -24,7 +24,7 @@ from tcc_shared.node.bus import check_log_path, open_bus
 from tcc_shared.node.cli import add_bus_options, add_run_options, package_version, run_node, secoc_setup
 from tcc_shared.units import RAD_S_PER_RPM, RPM_PER_RAD_S
 from tcu.controllers.adaptation import Calibration
-from tcu.controllers.slip import CONTROLLERS, make_slip_controller
+from tcu.controllers.slip import CONTROLLERS, ControllerConfig, make_slip_controller
 from tcu.faults import FAILSAFE_CAUSES, Fault
 from tcu.service import TccState, TcuConfig, TcuCore
 
@@ -107,6 +107,11 @@ class WatchedTcu:
                 f"slip {(core.omega_p - core.omega_t) * RPM_PER_RAD_S:.0f} RPM near the target "
                 f"{core.slip_target * RPM_PER_RAD_S:.0f} RPM (pressure {core.pressure / 1e3:.0f} kPa)"
             )
+        elif after == TccState.OPEN and core.faults & Fault.CLUTCH_OVERLOAD:
+            cause = (
+                f"clutch over temperature: estimated rise {core.thermal.temperature_rise:.0f} K, "  # type: ignore[union-attr]
+                "open until it has cooled"
+            )
         elif after == TccState.OPEN:
             cause = "slip control no longer requested" + (
                 " (tester request timed out)" if core.faults & Fault.TESTER_TIMEOUT else ""
@@ -138,6 +143,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--calibration",
         metavar="FILE",
         help="clutch calibration JSON: read at start if it exists, written with what was learned at the stop",
+    )
+    p.add_argument(
+        "--cylinders",
+        type=int,
+        default=4,
+        metavar="N",
+        help="cylinders of the (four-stroke) engine: the firing notch's frequency (default 4)",
     )
     p.add_argument(
         "--uds",
@@ -173,8 +185,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         contract = Contract(args.dbc)
         keys, fd_option = secoc_setup(args, contract)
         calibration = load_calibration(args.calibration, args.controller)
+        if not 1 <= args.cylinders <= 16:
+            raise ConfigError(f"--cylinders must be within 1..16, got {args.cylinders}")
         config = TcuConfig(
             controller=args.controller,
+            control=ControllerConfig(firings_per_rev=args.cylinders / 2.0),
             slip_target=None if args.slip_target is None else args.slip_target * RAD_S_PER_RPM,
             always_enabled=args.no_tester,
             secoc_keys=keys,
@@ -197,7 +212,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 + (f" {c.failsafe_causes}" if c.failsafe_causes else "")
                 + f", implausible samples {c.implausible_samples}, frames received "
                 f"{sum(core.rx.counts.values())}, rejected {core.rx.rejected_total}{rejected_by_class()}, "
-                f"overruns {c.overruns}, send failures {c.tx_failures}"
+                f"overruns {c.overruns}, send failures {c.tx_failures}, clutch overloads {c.clutch_overloads}"
             )
 
         watched = WatchedTcu(core, warn_virtual=args.mode == "realtime" and type(bus).__name__ == "VirtualBus")

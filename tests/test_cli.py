@@ -11,6 +11,7 @@ CASES = [
     (["tcu", "--interface", "socketcan"], "--channel"),
     (["tcu", "--dbc", "/nonexistent/tcc.dbc"], "DBC file not found"),
     (["tcu", "--slip-target", "nan"], "--slip-target"),
+    (["tcu", "--cylinders", "0"], "--cylinders"),
     (["tcu", "--interface", "virtual", "--log", "/nonexistent/x.log"], "folder"),
     (["plant-emulator", "--level", "nan"], "--level"),
     (["plant-emulator", "--scenario", "no-such-scenario"], "neither a built-in"),
@@ -19,6 +20,7 @@ CASES = [
     (["tcc-study", "run", "--faults", "no-such-set"], "unknown fault set"),
     (["tcc-study", "run", "--level", "inf"], "--level"),
     (["tcc-study", "run", "--mismatch", "150"], "mismatch"),
+    (["tcc-study", "margins", "--pump-rpm", "100"], "--pump-rpm"),
 ]
 
 

@@ -229,20 +229,38 @@ def tipout() -> None:
         )
 
 
-def low_rpm() -> None:
-    """The firing notch: a held slip at ~690 RPM (``low_rpm``), each controller with and without it, and the
-    nominal loops' sensitivity there."""
+def _without_notch() -> object:
+    """A patch of the TCU's controller factory that builds every controller with the firing notch off."""
     import dataclasses
 
     import tcu.service as service
-    from tcc_tools.margins import sensitivity
     from tcu.controllers.slip import ControllerConfig
 
     original = service.make_slip_controller
 
-    def without(name, nominal=None, config=None, calibration=None):  # type: ignore[no-untyped-def]
+    def without(name, nominal=None, config=None, calibration=None):
         cfg = dataclasses.replace(config or ControllerConfig(), firing_notch_max_hz=0.0)
         return original(name, nominal, cfg, calibration)
+
+    return patch.object(service, "make_slip_controller", without)
+
+
+def _off_and_on(spec: RunSpec) -> tuple[dict, dict]:
+    """The metric set of ``spec`` without and with the firing notch."""
+    with _without_notch():  # type: ignore[attr-defined]
+        m0 = run_closed_loop(spec).metrics
+    return m0, run_closed_loop(spec).metrics
+
+
+def low_rpm() -> None:
+    """The firing notch: a held slip at ~690 RPM (``low_rpm``), each controller with and without it, the
+    nominal loops' sensitivity there, and lock-ups summed over more low-speed conditions."""
+    import json
+    import tempfile
+    from pathlib import Path
+
+    from tcc_tools.margins import sensitivity
+    from tcu.controllers.slip import ControllerConfig
 
     print("## low_rpm scenario (engine ~690 RPM, firing ~23 Hz): without -> with the firing notch")
     print("   lock-ups, 5 Hz LP steady RMS and mean (RPM); nominal seed 0, A/C load at 4 s, mismatch30 seeds 1-3")
@@ -255,9 +273,7 @@ def low_rpm() -> None:
             ("A/C", RunSpec(controller=c, scenario="low_rpm", disturbances=("accessory",))),
             *((f"mm30 s{k}", RunSpec(controller=c, scenario="low_rpm", mismatch_pct=30.0, seed=k)) for k in (1, 2, 3)),
         ):
-            with patch.object(service, "make_slip_controller", without):
-                m0 = run_closed_loop(spec).metrics
-            m1 = run_closed_loop(spec).metrics
+            m0, m1 = _off_and_on(spec)
             cells.append(
                 f"{label} {m0['lockup_events']}->{m1['lockup_events']} "
                 f"{m0['steady_rms_lp_rpm']:.2f}->{m1['steady_rms_lp_rpm']:.2f} "
@@ -269,6 +285,29 @@ def low_rpm() -> None:
             f"{c:6s} |S| at 23 Hz {s0[-1]:.2f}->{s1[-1]:.2f}, peak {s0[:-1].max():.2f}->{s1[:-1].max():.2f}; "
             + "; ".join(cells)
         )
+    print("   more low-speed conditions: targets 20 and 80 RPM at ~690 RPM, 40 RPM at ~790 RPM; tip-in, misfire,")
+    print("   tip-out at ~690 RPM; mismatch30 seeds 5, 6, 8, 9; lock-ups summed, worst LP RMS without -> with")
+    with tempfile.TemporaryDirectory() as tmp:
+        files = {}
+        for name, rpm, target in (("lr20", 900, 20), ("lr80", 900, 80), ("lr790", 1000, 40)):
+            scenario = json.loads((Path(__file__).parents[1] / "plant_emulator/scenarios/low_rpm.json").read_text())
+            scenario.update(name=name, initial_pump_rpm=rpm, slip_target=[[0.0, target]])
+            files[name] = str(Path(tmp) / f"{name}.json")
+            Path(files[name]).write_text(json.dumps(scenario))
+        for c in CONTROLLERS:
+            specs = [RunSpec(controller=c, scenario=path) for path in files.values()]
+            specs += [
+                RunSpec(controller=c, scenario="low_rpm", disturbances=(d,)) for d in ("tipin", "misfire", "tipout")
+            ]
+            specs += [RunSpec(controller=c, scenario="low_rpm", mismatch_pct=30.0, seed=k) for k in (5, 6, 8, 9)]
+            pairs = [_off_and_on(spec) for spec in specs]
+            locks = [sum(m[i]["lockup_events"] for m in pairs) for i in (0, 1)]
+            worst = [max(m[i]["steady_rms_lp_rpm"] for m in pairs) for i in (0, 1)]
+            worse = sum(m[1]["lockup_events"] > m[0]["lockup_events"] for m in pairs)
+            print(
+                f"{c:6s} {len(specs)} runs: lock-ups {locks[0]} -> {locks[1]}, worst LP RMS {worst[0]:.2f} -> "
+                f"{worst[1]:.2f}, runs with more lock-ups {worse}"
+            )
 
 
 def study(path: str) -> None:
