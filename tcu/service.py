@@ -142,13 +142,11 @@ class TcuCore:
         counters.flood_windows = self.rx.floods
         self.slip_target = target
         thermal = self.thermal
-        if thermal is not None:
-            # the torque the clutch line gives at the pressure in force, at the measured slip: its heat
-            entries = thermal.overloads
-            if thermal.step(stage.capacity(self.pressure), inputs.omega_p - inputs.omega_t, dt):
-                faults |= Fault.CLUTCH_OVERLOAD
-                enabled = False
-            counters.clutch_overloads += thermal.overloads - entries
+        # the torque the clutch line gives at the pressure in force, at the measured slip: its heat
+        if thermal is not None and thermal.step(stage.capacity(self.pressure), inputs.omega_p - inputs.omega_t, dt):
+            faults |= Fault.CLUTCH_OVERLOAD
+            enabled = False
+            counters.clutch_overloads = thermal.overloads
         causes = faults & FAILSAFE_CAUSES
         action = modes.step(now, bool(causes), enabled)
         drive = self.handover

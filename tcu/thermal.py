@@ -57,7 +57,11 @@ class ClutchThermalModel:
 
     def __init__(self, config: ThermalConfig | None = None) -> None:
         self.config = config or ThermalConfig()
-        self._tau = self.config.heat_capacity * self.config.resistance
+        cfg = self.config
+        self._tau = cfg.heat_capacity * cfg.resistance
+        self._r, self._limit, self._reset = cfg.resistance, cfg.limit_k, cfg.reset_k
+        self._dt = math.nan
+        self._a = 1.0
         self.reset()
 
     def reset(self) -> None:
@@ -75,17 +79,20 @@ class ClutchThermalModel:
     def step(self, torque: float, slip: float, dt: float) -> bool:
         """Advance by ``dt``; returns :attr:`overloaded`."""
         p = abs(torque * slip)
-        if not (math.isfinite(p) and math.isfinite(dt) and dt > 0):
-            p, dt = 0.0, dt if math.isfinite(dt) and dt > 0 else 0.0
-        cfg = self.config
-        # exact for P held over the step: theta -> P R with time constant R C
-        a = math.exp(-dt / self._tau)
-        self.temperature_rise = p * cfg.resistance + (self.temperature_rise - p * cfg.resistance) * a
+        if dt != self._dt:  # exact for P held over the step: theta -> P R with time constant R C
+            if not (math.isfinite(dt) and dt > 0):
+                return self.overloaded
+            self._dt, self._a = dt, math.exp(-dt / self._tau)
+        if not math.isfinite(p):
+            p = 0.0
+        steady = p * self._r
+        theta = self.temperature_rise = steady + (self.temperature_rise - steady) * self._a
         self.power = p
         self.energy += p * dt
-        if not self.overloaded and self.temperature_rise > cfg.limit_k:
+        if self.overloaded:
+            if theta < self._reset:
+                self.overloaded = False
+        elif theta > self._limit:
             self.overloaded = True
             self.overloads += 1
-        elif self.overloaded and self.temperature_rise < cfg.reset_k:
-            self.overloaded = False
         return self.overloaded

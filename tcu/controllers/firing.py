@@ -93,6 +93,10 @@ class FiringNotch:
         self.max_hz = max_hz
         self.min_hz = min_hz
         self.speed_tau = speed_tau
+        to_speed = 2.0 * math.pi / firings_per_rev  # rad/s of engine speed per Hz of firing frequency
+        self._band = (min_hz * to_speed, max_hz * to_speed)
+        """The engine speeds (rad/s) between which the notch acts: one comparison per tick outside it."""
+        self._active = False
         self._pump = _Biquad(q)
         self._turbine = _Biquad(q)
         self.engine_speed = 0.0
@@ -110,17 +114,26 @@ class FiringNotch:
         self._pump.reset(omega_p)
         self._turbine.reset(omega_t)
         self.depth = 0.0
+        self._active = False
 
     def step(self, omega_p: float, omega_t: float, dt: float) -> tuple[float, float]:
         """Filtered ``(omega_p, omega_t)``, rad/s; the inputs themselves where the depth is 0."""
-        self.engine_speed += (omega_p - self.engine_speed) * min(dt / self.speed_tau, 1.0)
-        f = self.frequency
-        w0dt = 2.0 * math.pi * f * dt
-        if f < self.min_hz or f >= self.max_hz or w0dt >= 0.9 * math.pi:
-            self._pump.reset(omega_p)  # stays in steady state: a later start is bumpless
-            self._turbine.reset(omega_t)
+        speed = self.engine_speed = self.engine_speed + (omega_p - self.engine_speed) * min(dt / self.speed_tau, 1.0)
+        lo, hi = self._band
+        if not lo <= speed < hi:
+            self._active = False
             self.depth = 0.0
             return omega_p, omega_t
+        f = self.firings_per_rev * speed / (2.0 * math.pi)
+        w0dt = 2.0 * math.pi * f * dt
+        if w0dt >= 0.9 * math.pi:  # beyond what the sampled speeds carry
+            self._active = False
+            self.depth = 0.0
+            return omega_p, omega_t
+        if not self._active:  # entering the band: start from steady state at this sample (depth ~0 here)
+            self._pump.reset(omega_p)
+            self._turbine.reset(omega_t)
+            self._active = True
         k = math.tan(0.5 * w0dt)
         yp = self._pump.step(omega_p, k)
         yt = self._turbine.step(omega_t, k)
