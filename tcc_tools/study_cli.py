@@ -93,8 +93,10 @@ def cmd_run(args: argparse.Namespace) -> int:
         )
         for k in METRIC_ORDER:
             print(f"  {k:<20} {_fmt(m[k])}")
-        for k in ("steady_mean_rpm", "steady_rms_lp_rpm"):
+        for k in ("steady_mean_rpm", "steady_rms_lp_rpm", "clutch_energy_kj"):
             print(f"  {k:<20} {_fmt(m[k])}")
+        if m.get("clutch_overloads"):
+            print(f"  clutch_overloads     {m['clutch_overloads']} (thermal protection opened the clutch)")
         for i, ev in enumerate(m.get("events", [])):
             print(f"  event {i} at {ev['onset_s']:g} s: " + ", ".join(f"{k} {_fmt(ev[k])}" for k in EVENT_METRICS))
         size = m.get("level_size_nm_rms")
