@@ -107,11 +107,9 @@ class WatchedTcu:
                 f"slip {(core.omega_p - core.omega_t) * RPM_PER_RAD_S:.0f} RPM near the target "
                 f"{core.slip_target * RPM_PER_RAD_S:.0f} RPM (pressure {core.pressure / 1e3:.0f} kPa)"
             )
-        elif after == TccState.OPEN and core.faults & Fault.CLUTCH_OVERLOAD:
-            cause = (
-                f"clutch over temperature: estimated rise {core.thermal.temperature_rise:.0f} K, "  # type: ignore[union-attr]
-                "open until it has cooled"
-            )
+        elif after == TccState.OPEN and core.faults & Fault.CLUTCH_OVERLOAD and core.thermal is not None:
+            rise = core.thermal.temperature_rise
+            cause = f"clutch over temperature: estimated rise {rise:.0f} K, open until it has cooled"
         elif after == TccState.OPEN:
             cause = "slip control no longer requested" + (
                 " (tester request timed out)" if core.faults & Fault.TESTER_TIMEOUT else ""

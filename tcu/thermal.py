@@ -67,8 +67,6 @@ class ClutchThermalModel:
     def reset(self) -> None:
         self.temperature_rise = 0.0
         """theta, K above the oil."""
-        self.power = 0.0
-        """Slip power of the last step, W."""
         self.energy = 0.0
         """Heat taken since the reset, J."""
         self.overloaded = False
@@ -87,7 +85,6 @@ class ClutchThermalModel:
             p = 0.0
         steady = p * self._r
         theta = self.temperature_rise = steady + (self.temperature_rise - steady) * self._a
-        self.power = p
         self.energy += p * dt
         if self.overloaded:
             if theta < self._reset:

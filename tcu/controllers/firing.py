@@ -2,22 +2,16 @@
 
 The firing pulses put a line into both measured speeds at the firing frequency
 ``f = n omega_p / (2 pi)`` (``n`` firings per crank revolution: cylinders / 2 for a four-stroke).  No
-clutch pressure can cancel it -- the hydraulics pass a few per cent of it, and cancelling it would hand
-the pulses to the driveline, the opposite of isolation -- so the loop's answer to it only adds to it
-where the loop's sensitivity ``|S| = 1/|1 + L|`` exceeds 1.  On the TCU's nominal model every design
-has its phase crossover just above the driveline's torsional mode (~17 Hz) with about 6 dB of gain
-margin, so ``|S|`` peaks at 2.4-2.5 near 22 Hz (D-DOBC 1.55 at 18 Hz;
-:func:`tcc_tools.margins.sensitivity`).  A four-cylinder engine fires there at ~650 RPM: without the
-notch the loops double the firing ripple in a held slip at 690 RPM and I-DOBC locks the clutch
-(``low_rpm`` scenario).
+clutch pressure can cancel it -- cancelling it would hand the pulses to the driveline, the opposite of
+isolation -- so the loop's answer to it only adds to it where the loop's sensitivity ``|S| = 1/|1 + L|``
+exceeds 1.  Every design has its phase crossover just above the driveline's torsional mode, so ``|S|``
+peaks near 22 Hz (:func:`tcc_tools.margins.sensitivity`), where a four-cylinder engine fires at ~650 RPM.
 
-A notch lags below its centre, so it helps only where the firing line sits at that peak.  Centred on
-it, it takes the peak down (I-DOBC 2.42 -> 1.96 at 650 RPM); centred higher it moves the peak down in
-frequency and raises it (I-DOBC 3.75 with a notch at 35 Hz).  So it acts at full depth up to a firing
-frequency ``full_depth_hz`` (24 Hz) and fades out linearly to ``max_hz`` (28 Hz), where the peak
-sensitivity with the notch is back to the design's own; above, the speeds pass unchanged, bit for bit,
-and the loop is the one designed.  Below ``min_hz`` (an engine stalling or cranking) it is off too: a
-notch near the loop's crossover would take its phase.
+A notch lags below its centre: centred on that peak it lowers it, centred higher it pushes the peak down
+in frequency and raises it.  So it acts at full depth up to ``full_depth_hz`` of firing frequency and
+fades out to ``max_hz``; above, the speeds pass bit for bit and the loop is the one designed.  Below
+``min_hz`` (an engine stalling or cranking) it is off too: a notch near the crossover would take its
+phase.  The measured case for the band is in the README and BENCHMARKS.md.
 """
 
 from __future__ import annotations
@@ -104,11 +98,6 @@ class FiringNotch:
         self.depth = 0.0
         """Depth of the last step: 0 (speeds passed unchanged) .. 1 (full notch)."""
 
-    @property
-    def frequency(self) -> float:
-        """Firing frequency from the low-passed pump speed, Hz."""
-        return self.firings_per_rev * self.engine_speed / (2.0 * math.pi)
-
     def reset(self, omega_p: float, omega_t: float) -> None:
         self.engine_speed = omega_p
         self._pump.reset(omega_p)
@@ -124,7 +113,7 @@ class FiringNotch:
             self._active = False
             self.depth = 0.0
             return omega_p, omega_t
-        f = self.firings_per_rev * speed / (2.0 * math.pi)
+        f = self.firings_per_rev * speed / (2.0 * math.pi)  # Hz
         w0dt = 2.0 * math.pi * f * dt
         if w0dt >= 0.9 * math.pi:  # beyond what the sampled speeds carry
             self._active = False
