@@ -11,7 +11,7 @@ A notch lags below its centre: centred on that peak it lowers it, centred higher
 in frequency and raises it.  So it acts at full depth up to ``full_depth_hz`` of firing frequency and
 fades out to ``max_hz``; above, the speeds pass bit for bit and the loop is the one designed.  Below
 ``min_hz`` (an engine stalling or cranking) it is off too: a notch near the crossover would take its
-phase.  The measured case for the band is in the README and BENCHMARKS.md.
+phase.  The measured case for the band is in the README ("The engine's firing, at low engine speed").
 """
 
 from __future__ import annotations
