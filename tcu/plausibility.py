@@ -73,6 +73,15 @@ class ResidualConfig:
     pump_bound_rpm, turbine_bound_rpm : alarm when the low-passed innovation of that speed exceeds this, RPM
         (60 = 1.5 x 38.7 rounded up; 20 = 1.5 x 13.3 rounded up).
     settle : the residual is judged only after the observer has run this long (s) since its last reset.
+    clutch_uncertainty : the fraction of the clutch torque the clutch line may be wrong by before the
+        adaptation has learned it, -.  Each bound grows by the residual this fraction of the modelled
+        clutch torque leaves (:func:`clutch_torque_residual`), with that torque taken no larger than a
+        clutch this weak can carry against the reported engine torque, ``|T_e| / (1 - clutch_uncertainty)``.
+        Why: the bounds above were calibrated at the study's ~100 N·m; a clutch error is a torque
+        *fraction*, so at full load a healthy but weak clutch would cross them.  The cap keeps the
+        forgery's signature -- a commanded clutch torque wound up far above the engine torque it could
+        be holding -- outside the slack.  0.45 covers the drift ranges of issue #13 combined: friction
+        -30 % with hydraulic gain -20 % leaves 0.7 x 0.8 = 0.56 of the nominal torque.
     """
 
     observer_poles: tuple[float, float, float] = (-20.0, -25.0, -60.0)
@@ -80,6 +89,7 @@ class ResidualConfig:
     pump_bound_rpm: float = 60.0
     turbine_bound_rpm: float = 20.0
     settle: float = 0.3
+    clutch_uncertainty: float = 0.45
 
     def __post_init__(self) -> None:
         if len(self.observer_poles) != 3 or not all(math.isfinite(p) and p < 0 for p in self.observer_poles):
@@ -88,6 +98,9 @@ class ResidualConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"residual: {name} must be a finite positive number, got {v!r}")
+        unc = self.clutch_uncertainty
+        if not (math.isfinite(unc) and 0.0 <= unc < 1.0):
+            raise ConfigError(f"residual: clutch_uncertainty must be at least 0 and below 1, got {unc!r}")
 
 
 def discrete_plant(
@@ -127,6 +140,12 @@ class ResidualMonitor:
         self._filter_a = min(1.0, config.filter_pole * tick)
         self._cal_a = min(1.0, tick / CALIBRATION_LAG)
         self._bounds = (config.pump_bound_rpm * RAD_S_PER_RPM, config.turbine_bound_rpm * RAD_S_PER_RPM)
+        per_nm = clutch_torque_residual(self._ad, self._b, self._l)
+        unc = config.clutch_uncertainty
+        self._slack = (unc * abs(per_nm[0]) * RAD_S_PER_RPM, unc * abs(per_nm[1]) * RAD_S_PER_RPM)
+        """Growth of the (pump, turbine) bound per N·m of modelled clutch torque, rad/s per N·m."""
+        self._carry = 1.0 / (1.0 - unc)
+        """The largest clutch torque a clutch ``unc`` weak can carry, per N·m of engine torque."""
         self.peak_rpm = [0.0, 0.0]
         """Largest judged |residual| of pump and turbine speed since construction, RPM (calibration; not
         cleared by :meth:`reset`)."""
@@ -210,7 +229,22 @@ class ResidualMonitor:
             peak[0] = rp / RAD_S_PER_RPM
         if rt > peak[1] * RAD_S_PER_RPM:
             peak[1] = rt / RAD_S_PER_RPM
-        return rp <= self._bounds[0] and rt <= self._bounds[1]
+        carried = min(abs(u), abs(engine_torque) * self._carry)  # N·m the clutch error is a fraction of
+        return rp <= self._bounds[0] + self._slack[0] * carried and rt <= self._bounds[1] + self._slack[1] * carried
+
+
+def clutch_torque_residual(
+    ad: tuple[tuple[float, ...], ...], b_clutch: tuple[float, ...], gain: tuple[tuple[float, ...], ...]
+) -> tuple[float, float]:
+    """Steady innovation of (pump, turbine) speed per N·m of clutch torque the model does not have, RPM.
+
+    The estimation error ``e = x - x_hat`` of the observer ``x_hat+ = A_d x_hat + b u + L (y - C x_hat)``
+    under an unmodelled clutch torque ``dT`` obeys ``e+ = (A_d - L C) e + b dT``, so at rest
+    ``C e = C (I - A_d + L C)^-1 b dT``: the level the residual settles to (its low-pass has unit DC gain).
+    """
+    c = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    e = np.linalg.solve(np.eye(3) - np.array(ad) + np.array(gain) @ c, np.array(b_clutch))
+    return float(e[0]) / RAD_S_PER_RPM, float(e[1]) / RAD_S_PER_RPM
 
 
 STEP = 0.25 * RAD_S_PER_RPM

@@ -21,7 +21,7 @@ from tcc_shared.physics.params import NominalModel
 from tcc_shared.units import RAD_S_PER_RPM
 from tcc_tools.physical_study import CONDITIONS, STUDY_SET
 from tcc_tools.runner import RunSpec, run_closed_loop
-from tcu.plausibility import ResidualConfig, ResidualMonitor
+from tcu.plausibility import ResidualConfig, ResidualMonitor, clutch_torque_residual
 from tcu.service import TcuConfig
 
 CONTROLLERS = ("idobc", "ddobc", "dopc", "pi")
@@ -93,6 +93,9 @@ def test_residual_monitor_is_on_by_default_and_validated():
         ResidualConfig(pump_bound_rpm=0.0)
     with pytest.raises(ConfigError, match="observer_poles"):
         ResidualConfig(observer_poles=(-1.0, 2.0, -3.0))
+    for bad in (-0.1, 1.0, math.nan):
+        with pytest.raises(ConfigError, match="clutch_uncertainty"):
+            ResidualConfig(clutch_uncertainty=bad)
 
 
 def _trajectory(monitor_tick=1e-3, n=1500, torque=60.0, clutch_nm=55.0):
@@ -125,6 +128,53 @@ def test_speeds_the_model_explains_give_no_residual_and_a_forged_ramp_does():
     assert max(clean.peak_rpm) < 0.5
     assert 8.0 < forged.peak_rpm[1] < ResidualConfig().turbine_bound_rpm  # alone, a gentle braking's size
     assert math.isfinite(forged.residual_rpm()[1])
+
+
+def _weak_clutch(fraction_short, engine_nm, commanded_nm, uncertainty):
+    """The monitor on the nominal model's trajectory whose clutch gives ``1 - fraction_short`` of the
+    torque the TCU commands (its pressure): the settled pump residual, RPM, and whether it stayed plausible."""
+    nominal, xs, _p, _t = _trajectory(n=2000, torque=engine_nm, clutch_nm=commanded_nm * (1.0 - fraction_short))
+    clutch = nominal.clutch
+    pressure = commanded_nm / (clutch.torque_per_newton * clutch.piston_area) + clutch.spring_force / clutch.piston_area
+    monitor = ResidualMonitor(ResidualConfig(clutch_uncertainty=uncertainty), nominal, 1e-3)
+    ok = [monitor.plausible(x[0], x[1], pressure, engine_nm, k * 1e-3) for k, x in enumerate(xs)]
+    return monitor.residual_rpm()[0], all(ok)
+
+
+def test_a_weak_clutch_at_full_load_is_plausible_and_a_wound_up_command_is_not():
+    """A clutch error is a torque fraction: the pump residual settles at the observer's static gain times
+    the missing torque (:func:`clutch_torque_residual`), so at full load a healthy clutch 40 % short crosses
+    the fixed bound; the torque-scaled slack admits it.  The same missing torque with the command wound up
+    far above the engine torque (what a forged slip makes the TCU do) stays beyond the capped slack."""
+    nominal = NominalModel()
+    monitor = ResidualMonitor(ResidualConfig(), nominal, 1e-3)
+    per_nm_pump, per_nm_turbine = clutch_torque_residual(monitor._ad, monitor._b, monitor._l)
+    assert per_nm_pump < 0 < per_nm_turbine  # more clutch torque than modelled slows the pump
+    settled, plausible = _weak_clutch(0.4, 350.0, 450.0, ResidualConfig().clutch_uncertainty)
+    assert settled == pytest.approx(-per_nm_pump * 0.4 * 450.0, rel=0.02)
+    assert settled > ResidualConfig().pump_bound_rpm and plausible
+    assert not _weak_clutch(0.4, 350.0, 450.0, 0.0)[1]  # the fixed bound alone: a false alarm
+    # the clutch holds the engine's 150 N·m while the command sits at 450: the cap keeps the slack at the
+    # torque a clutch 45 % weak could carry against 150 N·m, not the 450 commanded
+    assert not _weak_clutch(300.0 / 450.0, 150.0, 450.0, ResidualConfig().clutch_uncertainty)[1]
+
+
+def test_a_healthy_weak_clutch_at_full_load_does_not_latch_a_sensor_fault(tmp_path):
+    """350 N·m held on the K-factor plant, whose clutch gives 31 % less torque per Pa than the TCU's line:
+    the clutch saturates short of the target during the engagement, the missing torque reaches ~120 N·m
+    (1.2 x the study's largest), and the residual must not call the sensors implausible (it did: FAIL_SAFE
+    latched for the drive cycle at 2.6 s)."""
+    import json
+    from importlib import resources
+
+    scenario = json.loads((resources.files("plant_emulator") / "scenarios" / "hold.json").read_text())
+    scenario.update(name="full-load", engine_torque=[[0.0, 350.0]], initial_pump_rpm=2500, duration=4.0)
+    path = tmp_path / "full_load.json"
+    path.write_text(json.dumps(scenario))
+    res = run_closed_loop(RunSpec(controller="idobc", scenario=str(path), plant="kfactor"), keep_nodes=True)
+    assert res.tcu is not None and res.tcu.residual is not None
+    assert res.metrics["failsafe_entries"] == 0 and not res.tcu.residual_latched
+    assert res.tcu.residual.peak_rpm[0] > ResidualConfig().pump_bound_rpm  # beyond the fixed bound: the slack held
 
 
 def calibrate(out=sys.stdout) -> None:
