@@ -28,11 +28,10 @@ import can
 import numpy as np
 
 from tcc_shared.contract.codec import COUNTER_MODULO, Contract, MessageSpec, e2e_p01_crc
+from tcc_tools.metrics import LOCKUP_RPM
 
 FAILSAFE_BUDGET_S = 0.080
 """Fault to zero clutch pressure: the detection-plus-reaction budget (docs/contract.md, tcu/modes.py)."""
-LOCKUP_RPM = 5.0
-"""True slip below this in SLIP is a lock-up (as :mod:`tcc_tools.metrics`)."""
 SETTLE_S = 1.0
 """Seconds after the entry into SLIP that :meth:`BusTrace.assert_no_lockup` leaves out by default."""
 
@@ -384,7 +383,8 @@ class BusTrace:
         return worst
 
     def assert_no_lockup(self, after: float | None = None, threshold_rpm: float = LOCKUP_RPM) -> None:
-        """Assert that the slip never falls below ``threshold_rpm`` while the TCU is in SLIP.
+        """Assert that the slip never enters the lock-up band ``|slip| < threshold_rpm`` while the TCU is in
+        SLIP (a slip below it is the converter overrunning, as in :mod:`tcc_tools.metrics`).
 
         Parameters
         ----------
@@ -392,20 +392,21 @@ class BusTrace:
             Trace time from which to judge, s.  Default: 1 s after the first entry into SLIP, the
             settling time :mod:`tcc_tools.metrics` leaves out of ``lockup_events`` too.
         threshold_rpm : float
-            Slip below this is a lock-up (default 5 RPM, as :mod:`tcc_tools.metrics`).
+            Half-width of the lock-up band (default 5 RPM, as :mod:`tcc_tools.metrics`).
         """
         __tracebackhide__ = True
         t, slip, _, in_slip, source = self._slip()
         if after is None:
             after = (float(t[in_slip][0]) + SETTLE_S) if in_slip.any() else 0.0
-        low = in_slip & (slip < threshold_rpm) & (t >= after - 1e-9)
+        low = in_slip & (np.abs(slip) < threshold_rpm) & (t >= after - 1e-9)
         if low.any():
             starts = np.flatnonzero(low & ~np.concatenate(([False], low[:-1])))
             shown = ", ".join(f"{_fmt_t(float(t[i]))} ({slip[i]:.1f} RPM)" for i in starts[:6])
+            closest = int(np.flatnonzero(low)[np.argmin(np.abs(slip[low]))])
             raise BusAssertionError(
-                f"expected no lock-up ({source} >= {threshold_rpm:g} RPM while in SLIP) from {_fmt_t(after)}: "
-                f"{starts.size} lock-up(s), {int(low.sum())} samples; lowest {float(slip[low].min()):.1f} RPM at "
-                f"{_fmt_t(float(t[low][np.argmin(slip[low])]))}.\n  entries at {shown}"
+                f"expected no lock-up (|{source}| >= {threshold_rpm:g} RPM while in SLIP) from {_fmt_t(after)}: "
+                f"{starts.size} lock-up(s), {int(low.sum())} samples; closest to 0: {float(slip[closest]):.1f} RPM "
+                f"at {_fmt_t(float(t[closest]))}.\n  entries at {shown}"
             )
 
     def assert_failsafe_within(

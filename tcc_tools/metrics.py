@@ -2,7 +2,10 @@
 
 Phase: from 1 s after the TCU first reports SLIP to the end of the record.  Definitions:
 
-* ``lockup_events`` -- entries into true slip < 5 RPM; ``lockup_time_s`` -- time spent there;
+* ``lockup_events`` -- entries into the lock-up band, true ``|slip| < 5 RPM``; ``lockup_time_s`` -- time
+  spent there.  A slip below the band is the converter overrunning (coast: the turbine drives the pump,
+  the clutch open or slipping backwards), not a lock-up -- the emulator's clutch has no stiction, so the
+  slip passes through zero rather than sticking there; it counts in the error metrics instead;
 * ``coupled_time_s`` -- time with true slip > 100 RPM (the converter runs away from slip control);
 * ``rms_error_rpm`` / ``max_abs_error_rpm`` -- of true slip minus the requested target;
 * ``tracking_rms_rpm`` -- the same error through a 5 Hz first-order low-pass (started at engagement):
@@ -26,6 +29,7 @@ from typing import Any
 import numpy as np
 
 LOCKUP_RPM = 5.0
+"""Half-width of the lock-up band around zero true slip, RPM."""
 COUPLED_RPM = 100.0
 SETTLE_S = 1.0
 LOWPASS_HZ = 5.0
@@ -129,7 +133,7 @@ class SlipMetrics:
         self._sq_lp += err_lp * err_lp
         self._max_abs = max(self._max_abs, abs(err))
         self._min_slip = min(self._min_slip, slip)
-        low = slip < LOCKUP_RPM
+        low = abs(slip) < LOCKUP_RPM
         if low and (self._n == 1 or not self._low_prev):
             self._entries += 1
         self._low_prev = low
@@ -188,7 +192,7 @@ EVENT_METRICS = (
 )
 """Per-event metrics: the largest |slip - target| raw and through the 5 Hz low-pass, the time from the
 onset until the low-passed error is back within +-5 RPM for good (within the window), entries into
-slip < 5 RPM and the time there, and the integral of the low-passed |error|, RPM s."""
+the lock-up band ``|slip| < 5 RPM`` and the time there, and the integral of the low-passed |error|, RPM s."""
 
 
 def event_metrics(
@@ -213,7 +217,7 @@ def event_metrics(
             continue
         tw, ew, lw, sw = t[w], err[w], lp[w], slip[w]
         outside = np.flatnonzero(np.abs(lw) > RECOVERY_BAND_RPM)
-        low = sw < LOCKUP_RPM
+        low = np.abs(sw) < LOCKUP_RPM
         entries = int(low[0]) + int(np.sum(low[1:] & ~low[:-1]))
         dt = np.diff(tw, prepend=tw[0])
         out.append(

@@ -19,7 +19,9 @@ Metrics (computed here from the run's arrays; slip = pump - turbine speed, RPM)
 Windows start when slip control starts (4 s): ``whole`` = the whole controlled window (4-10 s),
 ``engage`` = the engagement transient (its first second, 300 -> 50 RPM), ``steady`` = the rest.
 
-* ``lockups_<window>`` -- entries into slip < 5 RPM (a run that starts the window locked counts one);
+* ``lockups_<window>`` -- entries into slip < 5 RPM (a run that starts the window locked counts one).
+  One-sided, unlike :mod:`tcc_tools.metrics`: the linear thesis plant has no reverse flow and no
+  clutch torque reversal, so its slip below zero is where a real clutch would have locked;
 * ``tracking_rms_steady`` -- RMS of the slip error through a 5 Hz first-order low-pass started at
   engagement (the services' ``tracking_rms_rpm``), over the steady window;
 * ``p95_error_steady`` -- 95th percentile of |slip - target| over the steady window, RPM;

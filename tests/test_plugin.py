@@ -199,7 +199,7 @@ def test_slip_and_lockup_assertions(cruise):
         cruise.assert_slip_within(worst / 2, after=t + 1.0)
     assert f"expected slip within +-{worst / 2:g} RPM of its target from" in str(e.value)
     assert "worst at" in str(e.value) and "(true slip, 50 ms mean)" in str(e.value)
-    with pytest.raises(BusAssertionError, match=r"expected no lock-up \(true slip >= 100 RPM"):
+    with pytest.raises(BusAssertionError, match=r"expected no lock-up \(\|true slip\| >= 100 RPM"):
         cruise.assert_no_lockup(threshold_rpm=100.0)
 
 

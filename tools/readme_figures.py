@@ -327,6 +327,23 @@ def study(path: str) -> None:
             v = v[np.isfinite(v)]
             cells.append(f"{k} {(v.sum() if k == 'lockup_events' else v.mean()) if len(v) else math.nan:.2f}")
         print(f"{cond:11s} {c:6s} " + ", ".join(cells))
+    print("## the README's table: lock-ups summed · mean LP peak, RPM · mean recovery, s · mean steady error, RPM")
+    print("| plant | I-DOBC | D-DOBC | DA-DOPC | PI |\n|---|---|---|---|---|")
+    for cond in dict.fromkeys(r["condition"] for r in rows):
+        cells = []
+        for c in CONTROLLERS:
+            vals = agg[(cond, c)]
+
+            def mean(k: str, v: dict[str, list[float]] = vals) -> float:
+                x = np.array(v[k])
+                return float(x[np.isfinite(x)].mean())
+
+            locks = int(np.nansum(vals["lockup_events"]))
+            cells.append(
+                f"{locks} · {mean('event_peak_dev_lp_rpm'):.1f} · {mean('event_recovery_s'):.2f} · "
+                f"{mean('steady_mean_rpm'):+.2f}"
+            )
+        print(f"| {cond} | " + " | ".join(cells) + " |")
     print("## unknown-torque events: I-DOBC / PI ratio of peak LP deviation and recovery, per condition")
     for cond in dict.fromkeys(r["condition"] for r in rows):
         for dist in ("accessory", "misfire"):
