@@ -82,6 +82,9 @@ class ResidualConfig:
         forgery's signature -- a commanded clutch torque wound up far above the engine torque it could
         be holding -- outside the slack.  0.45 covers the drift ranges of issue #13 combined: friction
         -30 % with hydraulic gain -20 % leaves 0.7 x 0.8 = 0.56 of the nominal torque.
+    confirm : s a residual must stay beyond its bound before a sample is judged implausible.  A driveline
+        transient the rigid model lacks (the shuffle after a harsh tip-in at low engine speed) crosses a
+        bound for a few ms; what a forgery makes the clutch do keeps it beyond for seconds.
     """
 
     observer_poles: tuple[float, float, float] = (-20.0, -25.0, -60.0)
@@ -90,10 +93,13 @@ class ResidualConfig:
     turbine_bound_rpm: float = 20.0
     settle: float = 0.3
     clutch_uncertainty: float = 0.45
+    confirm: float = 0.04
 
     def __post_init__(self) -> None:
         if len(self.observer_poles) != 3 or not all(math.isfinite(p) and p < 0 for p in self.observer_poles):
             raise ConfigError(f"residual: observer_poles must be three negative numbers, got {self.observer_poles}")
+        if not (math.isfinite(self.confirm) and self.confirm >= 0.0):
+            raise ConfigError(f"residual: confirm must be a finite number of seconds >= 0, got {self.confirm!r}")
         for name in ("filter_pole", "pump_bound_rpm", "turbine_bound_rpm", "settle"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
@@ -160,6 +166,8 @@ class ResidualMonitor:
         self.judged = False
         """Whether the last sample was judged (the observer had settled)."""
         self.last_time = math.nan
+        self.beyond_since = math.nan
+        """When the residual last went beyond its bound and has stayed there, s (NaN: within)."""
 
     def follow_calibration(self, torque_per_pa: float, kiss_pa: float) -> None:
         """Move the clutch line the observer uses (N·m/Pa, Pa) towards the TCU's learned calibration, one
@@ -230,7 +238,12 @@ class ResidualMonitor:
         if rt > peak[1] * RAD_S_PER_RPM:
             peak[1] = rt / RAD_S_PER_RPM
         carried = min(abs(u), abs(engine_torque) * self._carry)  # N·m the clutch error is a fraction of
-        return rp <= self._bounds[0] + self._slack[0] * carried and rt <= self._bounds[1] + self._slack[1] * carried
+        if rp <= self._bounds[0] + self._slack[0] * carried and rt <= self._bounds[1] + self._slack[1] * carried:
+            self.beyond_since = math.nan
+            return True
+        if not self.beyond_since <= now:  # NaN: it has just gone beyond
+            self.beyond_since = now
+        return now - self.beyond_since < self.config.confirm - 1e-9  # not yet confirmed: still plausible
 
 
 def clutch_torque_residual(

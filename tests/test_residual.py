@@ -96,6 +96,8 @@ def test_residual_monitor_is_on_by_default_and_validated():
     for bad in (-0.1, 1.0, math.nan):
         with pytest.raises(ConfigError, match="clutch_uncertainty"):
             ResidualConfig(clutch_uncertainty=bad)
+    with pytest.raises(ConfigError, match="confirm"):
+        ResidualConfig(confirm=-0.01)
 
 
 def _trajectory(monitor_tick=1e-3, n=1500, torque=60.0, clutch_nm=55.0):
@@ -175,6 +177,42 @@ def test_a_healthy_weak_clutch_at_full_load_does_not_latch_a_sensor_fault(tmp_pa
     assert res.tcu is not None and res.tcu.residual is not None
     assert res.metrics["failsafe_entries"] == 0 and not res.tcu.residual_latched
     assert res.tcu.residual.peak_rpm[0] > ResidualConfig().pump_bound_rpm  # beyond the fixed bound: the slack held
+
+
+def test_a_residual_beyond_its_bound_is_implausible_only_once_it_has_stayed_there_for_confirm():
+    """A clutch 40 % short at 450 N·m commanded, no torque slack: the pump residual crosses its fixed
+    bound and stays beyond; the samples stay plausible for ``confirm`` after the crossing and are
+    implausible from then on."""
+    nominal, xs, _p, _t = _trajectory(n=2000, torque=350.0, clutch_nm=450.0 * 0.6)
+    clutch = nominal.clutch
+    pressure = 450.0 / (clutch.torque_per_newton * clutch.piston_area) + clutch.spring_force / clutch.piston_area
+    cfg = ResidualConfig(clutch_uncertainty=0.0)
+    monitor = ResidualMonitor(cfg, nominal, 1e-3)
+    crossed = first_alarm = math.nan
+    for k, x in enumerate(xs):
+        now = k * 1e-3
+        ok = monitor.plausible(x[0], x[1], pressure, 350.0, now)
+        if math.isnan(crossed) and not math.isnan(monitor.beyond_since):
+            crossed = monitor.beyond_since
+        if not ok and math.isnan(first_alarm):
+            first_alarm = now
+        if not math.isnan(first_alarm):
+            assert not ok  # beyond for good: every later sample is implausible
+    assert crossed < first_alarm
+    assert first_alarm - crossed == pytest.approx(cfg.confirm, abs=1.5e-3)
+
+
+def test_a_driveline_transient_at_low_engine_speed_does_not_latch_a_sensor_fault():
+    """A 150 N·m tip-in in 0.1 s at ~690 RPM: the clutch nearly locks and the driveline's shuffle, which
+    the rigid model lacks, takes the turbine residual beyond its bound for ~15 ms (it latched FAIL_SAFE
+    for DA-DOPC and PI); a forgery keeps it beyond for seconds."""
+    res = run_closed_loop(
+        RunSpec(controller="dopc", scenario="low_rpm", duration=5.0, disturbances=("tipin:delta=150,rise=0.1",)),
+        keep_nodes=True,
+    )
+    assert res.tcu is not None and res.tcu.residual is not None
+    assert res.metrics["failsafe_entries"] == 0 and res.tcu.counters.residual_alarms == 0
+    assert res.tcu.residual.peak_rpm[1] > ResidualConfig().turbine_bound_rpm  # beyond the bound, not confirmed
 
 
 def calibrate(out=sys.stdout) -> None:

@@ -197,7 +197,7 @@ def test_forged_ramp_is_accepted_by_e2e_and_rejected_by_secoc(secoc):
 
 def test_forged_ramp_without_secoc_is_caught_by_the_residual_monitor():
     """E2E accepts every forged frame; the residual monitor (on by default) flags the speeds the model
-    cannot explain: IMPLAUSIBLE_SENSOR within 0.6 s of the ramp's onset (the figure: BENCHMARKS.md,
+    cannot explain: IMPLAUSIBLE_SENSOR within 0.65 s of the ramp's onset (the figure: BENCHMARKS.md,
     "Residual calibration"), latched, so the TCU stays in FAIL_SAFE and does not re-engage into the forged
     speeds.  The ramp alone looks like gentle braking; what the monitor can tell apart is the clutch
     lock-up it leads to, too late for the 80 ms FTTI, which SecOC meets."""
@@ -214,7 +214,7 @@ def test_forged_ramp_without_secoc_is_caught_by_the_residual_monitor():
     assert m["injected_faults"]["forge_ramp"] == 3000 and m["rejected_frames"].get("WRONG_CRC", 0) == 0
     assert m["failsafe_entries"] == 1 and tcu.counters.failsafe_causes == {"IMPLAUSIBLE_SENSOR": 1}
     assert tcu.counters.residual_alarms >= 3 and tcu.residual_latched
-    assert 0.0 < detected <= 0.6 and released <= 0.7
+    assert 0.0 < detected <= 0.65 and released <= 0.75
     assert (mode[t > onset + detected] == TccState.FAIL_SAFE).all()  # latched: no re-engagement
     assert m["lockup_time_s"] < 0.5  # 3.2 s without the monitor
 
