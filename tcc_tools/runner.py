@@ -230,6 +230,7 @@ def run_closed_loop(
     metrics["tick_us_p99"] = stats.p99_us()
     metrics["realtime_factor"] = (n_ticks * period) / wall if wall > 0 else math.nan
     metrics["failsafe_entries"] = tcu.counters.failsafe_entries
+    metrics["failsafe_causes"] = dict(tcu.counters.failsafe_causes)
     metrics["clutch_overloads"] = tcu.counters.clutch_overloads
     metrics["plant_diverged_at_s"] = diverged_at
     if spec.faults is not None or emu.fault_specs:

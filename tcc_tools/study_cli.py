@@ -97,6 +97,9 @@ def cmd_run(args: argparse.Namespace) -> int:
             print(f"  {k:<20} {_fmt(m[k])}")
         if m.get("clutch_overloads"):
             print(f"  clutch_overloads     {m['clutch_overloads']} (thermal protection opened the clutch)")
+        if m.get("failsafe_entries"):
+            causes = ", ".join(f"{name} {n}" for name, n in m.get("failsafe_causes", {}).items())
+            print(f"  failsafe_entries     {m['failsafe_entries']} (clutch released; causes: {causes})")
         for i, ev in enumerate(m.get("events", [])):
             print(f"  event {i} at {ev['onset_s']:g} s: " + ", ".join(f"{k} {_fmt(ev[k])}" for k in EVENT_METRICS))
         size = m.get("level_size_nm_rms")

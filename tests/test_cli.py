@@ -209,3 +209,16 @@ def test_lockstep_emulator_stops_cleanly_on_sigterm_and_sigint(tmp_path, sig):
     assert r.returncode == 0, r.stderr
     assert "Traceback" not in r.stderr and "KeyboardInterrupt" not in r.stderr
     assert log.exists()  # the log was closed in order
+
+
+def test_study_run_names_what_drove_the_safe_state(capsys):
+    """A run that ends in FAIL_SAFE says so and why, in the text and in the JSON (``failsafe_causes``)."""
+    from tcc_tools.study_cli import main as study_main
+
+    assert study_main(["run", "--faults", "sensor-stop", "--duration", "7.5"]) == 0
+    assert "failsafe_entries     1 (clutch released; causes: SENSOR_INVALID 1)" in capsys.readouterr().out
+    assert study_main(["run", "--faults", "sensor-stop", "--duration", "7.5", "--json"]) == 0
+    m = json.loads(capsys.readouterr().out)
+    assert m["failsafe_entries"] == 1 and m["failsafe_causes"] == {"SENSOR_INVALID": 1}
+    assert study_main(["run", "--duration", "3", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["failsafe_causes"] == {}
