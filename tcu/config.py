@@ -134,7 +134,8 @@ class TcuCounters:
     flood_windows: int = 0
     """Receive windows in which one of the TCU's receive IDs was flooded with rejected frames."""
     residual_alarms: int = 0
-    """Samples whose model residual exceeded its bound (a subset of ``implausible_samples``)."""
+    """Samples whose model residual was beyond its bound for ``ResidualConfig.confirm`` or longer (a subset
+    of ``implausible_samples``)."""
     clutch_overloads: int = 0
     """Times the clutch thermal model opened the clutch (:mod:`tcu.thermal`)."""
 
