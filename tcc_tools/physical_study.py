@@ -164,7 +164,8 @@ def write_table(rows: list[dict[str, Any]], path: Path, command: str) -> None:
         "",
         "Scenario `hold` (40 RPM from 1 s, event at 4 s). Per-event metrics over 2.5 s from the onset; LP = the 5 Hz "
         "low-passed slip error; recovery = until the LP error stays within ±5 RPM; steady = 2 s after SLIP entry to "
-        "the event. Conditions: see `tcc_tools/physical_study.py` `CONDITIONS`.",
+        "the event; lock-ups = entries into |true slip| < 5 RPM over the run. Conditions: see "
+        "`tcc_tools/physical_study.py` `CONDITIONS`.",
         "",
         "| condition | disturbance | controller | seeds | lock-ups | peak LP RPM | peak raw RPM | recovery s "
         "| IAE LP RPM·s | steady mean RPM | steady LP RMS RPM | tracking RMS RPM | learned gain % | fail-safe |",
