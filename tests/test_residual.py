@@ -162,10 +162,10 @@ def test_a_weak_clutch_at_full_load_is_plausible_and_a_wound_up_command_is_not()
 
 
 def test_a_healthy_weak_clutch_at_full_load_does_not_latch_a_sensor_fault(tmp_path):
-    """350 N·m held on the K-factor plant, whose clutch gives 31 % less torque per Pa than the TCU's line:
-    the clutch saturates short of the target during the engagement, the missing torque reaches ~120 N·m
-    (1.2 x the study's largest), and the residual must not call the sensors implausible (it did: FAIL_SAFE
-    latched for the drive cycle at 2.6 s)."""
+    """350 N·m held on the K-factor plant, whose clutch gives 27 % less torque per Pa than the TCU's line
+    (kiss point 60 kPa): during the engagement ~120 N·m of the clutch torque the TCU's line predicts is
+    missing, and the residual must not call the sensors implausible (it did: FAIL_SAFE latched for the
+    drive cycle at 2.6 s)."""
     import json
     from importlib import resources
 
