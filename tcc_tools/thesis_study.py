@@ -51,6 +51,7 @@ import numpy as np
 
 from plant_emulator.disturbance import READINGS, reading_gain
 from tcc_shared.errors import ConfigError
+from tcc_tools.metrics import LOCKUP_RPM
 
 CHOSEN_READING = "rpm-number"
 """The reading the study runs under (the calibration decision; see :func:`write_calibration`)."""
@@ -59,7 +60,6 @@ LEVELS: tuple[float, ...] = (0.0, 10.0, 25.0, 50.0, 100.0)
 CALIBRATION_LEVELS: tuple[float, ...] = (0.0, 10.0, 25.0, 100.0)
 STUDY_CONTROLLERS: tuple[str, ...] = ("dopc", "dopc_fast", "ddobc", "idobc", "idobc_lms", "pi")
 BASELINES: tuple[str, ...] = ("dopc", "dopc_fast", "ddobc", "idobc")
-LOCKUP_RPM = 5.0
 RUNAWAY_RPM = 100.0
 ENGAGE_S = 1.0
 LOWPASS_HZ = 5.0

@@ -151,6 +151,7 @@ class ResidualMonitor:
         self._slack = (unc * abs(per_nm[0]) * RAD_S_PER_RPM, unc * abs(per_nm[1]) * RAD_S_PER_RPM)
         """Growth of the (pump, turbine) bound per N·m of modelled clutch torque, rad/s per N·m."""
         self._carry = 1.0 / (1.0 - unc)
+        self._confirm = config.confirm - 1e-9
         """The largest clutch torque a clutch ``unc`` weak can carry, per N·m of engine torque."""
         self.peak_rpm = [0.0, 0.0]
         """Largest judged |residual| of pump and turbine speed since construction, RPM (calibration; not
@@ -243,7 +244,7 @@ class ResidualMonitor:
             return True
         if not self.beyond_since <= now:  # NaN: it has just gone beyond
             self.beyond_since = now
-        return now - self.beyond_since < self.config.confirm - 1e-9  # not yet confirmed: still plausible
+        return now - self.beyond_since < self._confirm  # not yet confirmed: still plausible
 
 
 def clutch_torque_residual(

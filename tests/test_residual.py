@@ -163,9 +163,8 @@ def test_a_weak_clutch_at_full_load_is_plausible_and_a_wound_up_command_is_not()
 
 def test_a_healthy_weak_clutch_at_full_load_does_not_latch_a_sensor_fault(tmp_path):
     """350 N·m held on the K-factor plant, whose clutch gives 27 % less torque per Pa than the TCU's line
-    (kiss point 60 kPa): during the engagement ~120 N·m of the clutch torque the TCU's line predicts is
-    missing, and the residual must not call the sensors implausible (it did: FAIL_SAFE latched for the
-    drive cycle at 2.6 s)."""
+    (kiss point 60 kPa): the clutch torque missing during the engagement is a fraction of a large torque,
+    beyond the fixed bound, and a healthy clutch short of capacity is not a sensor fault."""
     import json
     from importlib import resources
 
@@ -204,8 +203,8 @@ def test_a_residual_beyond_its_bound_is_implausible_only_once_it_has_stayed_ther
 
 def test_a_driveline_transient_at_low_engine_speed_does_not_latch_a_sensor_fault():
     """A 150 N·m tip-in in 0.1 s at ~690 RPM: the clutch nearly locks and the driveline's shuffle, which
-    the rigid model lacks, takes the turbine residual beyond its bound for ~15 ms (it latched FAIL_SAFE
-    for DA-DOPC and PI); a forgery keeps it beyond for seconds."""
+    the rigid model lacks, takes the turbine residual beyond its bound for a few ms -- shorter than
+    ``confirm``, while a forgery keeps it beyond for seconds."""
     res = run_closed_loop(
         RunSpec(controller="dopc", scenario="low_rpm", duration=5.0, disturbances=("tipin:delta=150,rise=0.1",)),
         keep_nodes=True,

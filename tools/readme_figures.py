@@ -310,6 +310,11 @@ def low_rpm() -> None:
             )
 
 
+def _finite_mean(values: list[float]) -> float:
+    x = np.array(values)
+    return float(x[np.isfinite(x)].mean())
+
+
 def study(path: str) -> None:
     with open(path) as fh:
         rows = list(csv.DictReader(fh))
@@ -333,15 +338,10 @@ def study(path: str) -> None:
         cells = []
         for c in CONTROLLERS:
             vals = agg[(cond, c)]
-
-            def mean(k: str, v: dict[str, list[float]] = vals) -> float:
-                x = np.array(v[k])
-                return float(x[np.isfinite(x)].mean())
-
             locks = int(np.nansum(vals["lockup_events"]))
             cells.append(
-                f"{locks} · {mean('event_peak_dev_lp_rpm'):.1f} · {mean('event_recovery_s'):.2f} · "
-                f"{mean('steady_mean_rpm'):+.2f}"
+                f"{locks} · {_finite_mean(vals['event_peak_dev_lp_rpm']):.1f} · "
+                f"{_finite_mean(vals['event_recovery_s']):.2f} · {_finite_mean(vals['steady_mean_rpm']):+.2f}"
             )
         print(f"| {cond} | " + " | ".join(cells) + " |")
     print("## unknown-torque events: I-DOBC / PI ratio of peak LP deviation and recovery, per condition")
