@@ -1,5 +1,5 @@
-"""UDS end to end on a real SocketCAN vcan0: ``tcu --uds`` and ``plant-emulator --no-tester`` as processes,
-the ``udsoncan`` client over ``can-isotp`` (python-can socketcan) as the tester, candump recording.
+"""UDS end to end on a real SocketCAN vcan0: ``tcu --uds`` and ``plant-emulator --no-tester`` as processes in
+lockstep, the ``udsoncan`` client over ``can-isotp`` (python-can socketcan) as the tester, candump recording.
 
 Run through the sandbox where the kernel has no CAN:
     TCC_REQUIRE_VCAN=1 tools/vcan-sandbox -- .venv/bin/python -m pytest -q -m vcan tests/test_vcan_uds.py
@@ -8,16 +8,20 @@ are functional (responses, states reached, DTCs, frame format); inside User-Mode
 TCU overruns (tests/test_vcan.py), so nothing here depends on control quality or timing.
 """
 
+import json
+import math
 import os
 import signal
 import subprocess
 import sys
 import tempfile
 import time
+from pathlib import Path
 
 import can
 import pytest
 
+import plant_emulator
 from tcc_tools.pytest_plugin import require_vcan, wait_for_frame
 from tcc_tools.trace import read_log
 
@@ -57,25 +61,55 @@ def _read_back(proc, out, err, timeout):
     return out.read(), err.read()
 
 
-def wait_for_tcu(contract, timeout=120.0):
-    """Block until the TCU sends its first command frame (Python start-up inside UML takes seconds)."""
-    wait_for_frame(contract.spec("TCC_COMMAND").frame_id, timeout=timeout)
+FAULT_AT = 8.0
+"""Simulated s at which the emulator freezes the speed frames' alive counter (the scenario below)."""
+
+
+def _tail(text, lines=30):
+    return "\n".join(text.strip().splitlines()[-lines:])
+
+
+def hold_with_frozen_counter(path):
+    """The ``hold`` scenario, long, with the speed frames' alive counter frozen from :data:`FAULT_AT`: the
+    TCU rejects them as REPEATED and the speed message times out (SENSOR_INVALID) while frames still
+    arrive, so a lockstep TCU goes on ticking and answering through the fault."""
+    scenario = json.loads((Path(plant_emulator.__file__).parent / "scenarios" / "hold.json").read_text())
+    scenario.update(
+        name="hold-frozen-counter",
+        duration=FAULT_AT + 100.0,
+        faults=[{"kind": "frozen_counter", "start": FAULT_AT, "end": FAULT_AT + 0.5}],
+    )
+    path.write_text(json.dumps(scenario))
+    return path
 
 
 def test_udsoncan_client_against_tcu_process_on_vcan0(contract, tmp_path):
+    """The pair runs in lockstep: inside User-Mode Linux (one CPU) a real-time pair missed 24004 of 36501
+    TCU ticks and 1092 speed frames arrived STALE, so the inputs never proved healthy for the 100 ms an
+    engagement needs and the routine could not engage (CI failed so).  In lockstep every tick has its
+    sample; the client's requests still come in wall time, answered in the TCU's next tick."""
     version = subprocess.run(
         [sys.executable, "-m", "tcu.cli", "--version"], capture_output=True, text=True, check=True
     ).stdout.split()[-1]
+    scenario = hold_with_frozen_counter(tmp_path / "hold-frozen-counter.json")
     dump_path = tmp_path / "uds.log"
+    err = emu_err = ""
+    failure: BaseException | None = None
+    states: set[str] = set()
+    started_at = math.nan
     with dump_path.open("w") as fh:
         # 0x7E1 and 0x7E9 differ in bit 3 only: one candump filter takes both
         dump = subprocess.Popen(["candump", "-L", "vcan0,7E1:7F7"], stdout=fh)
-        tcu = spawn("tcu.cli", "--uds", "-v")
-        wait_for_tcu(contract)
-        emu = spawn("plant_emulator.cli", "--no-tester", "--no-truth", "--scenario", "hold", "--duration", "20")
+        tcu = spawn("tcu.cli", "--mode", "lockstep", "--uds", "-v")
+        # a lockstep TCU announces itself with TCU_STATUS until its first sample (start-up in UML takes seconds)
+        wait_for_frame(contract.spec("TCU_STATUS").frame_id, timeout=120)
+        emu = spawn(
+            "plant_emulator.cli", "--mode", "lockstep", "--no-tester", "--no-truth", "--scenario", str(scenario), "-v"
+        )
+        # the TCU answers from its ticks: wait for the emulator's first sample
+        wait_for_frame(contract.spec("SPEED_SENSORS").frame_id, timeout=120)
         bus = can.Bus(interface="socketcan", channel="vcan0")
         client = open_client(bus, version)
-        states = set()
         try:
             with client:
                 assert read(client, 0xF186) == 1
@@ -87,41 +121,52 @@ def test_udsoncan_client_against_tcu_process_on_vcan0(contract, tmp_path):
                 client.write_data_by_identifier(0x0102, 400)
                 assert read(client, 0x0102) == 400
                 assert client.start_routine(0x0301).positive
+                started_at = read(client, 0x0100) / 1e3  # DID 0x0100: the TCU's time, ms
+                assert started_at < FAULT_AT - 5, (
+                    f"the routine started at {started_at:.1f} s simulated, too close to the fault at {FAULT_AT} s: "
+                    "the lockstep ran faster than this test allows for"
+                )
 
                 def engaged():
                     client.tester_present()
                     state = read(client, 0x0104)
                     states.add(TccState(state).name)
-                    # FAIL_SAFE is entered only from ENGAGING or SLIP (tcu.modes): the routine engaged, and a
-                    # stall of this machine may trip the safe state between two of these polls
-                    return state in (TccState.ENGAGING, TccState.SLIP, TccState.FAIL_SAFE)
+                    return state in (TccState.ENGAGING, TccState.SLIP)
 
-                assert wait_for(engaged, timeout=60), f"the routine did not engage the clutch: states {states}"
-                # the emulator ends after 20 s: the sensor frames stop, the TCU enters FAIL_SAFE, a DTC is set
-                # (or was set earlier, by a fail-safe entry during a stall of this machine)
-                emu.communicate(timeout=180)
+                assert wait_for(engaged, timeout=120), f"the routine did not engage the clutch: states {states}"
+                # the frozen counter: the speed message times out, the TCU enters FAIL_SAFE, a DTC is set
                 code = DTCS[Fault.SENSOR_INVALID][0]
 
                 def confirmed():
                     client.tester_present()
                     return [d for d in client.get_dtc_by_status_mask(0x08).service_data.dtcs if d.id == code]
 
-                assert wait_for(confirmed, timeout=30), "no confirmed U0100-87 after the sensor frames stopped"
+                assert wait_for(confirmed, timeout=300), "no confirmed U0100-87 after the speed frames froze"
                 snapshots = client.get_dtc_snapshot_by_dtc_number(code, record_number=1).service_data.dtcs[0].snapshots
                 assert {s.did for s in snapshots} == {0x0100, 0x0106, 0x0107, 0x0103, 0x0104}
                 client.clear_dtc(0xFFFFFF)
                 assert client.get_dtc_by_status_mask(0x08).service_data.dtcs == []
+        except BaseException as error:  # re-raised below with what the nodes printed
+            failure = error
         finally:
             bus.shutdown()
+            # SIGTERM ends the lockstep emulator as Ctrl-C does; the TCU ends when its samples stop
             if emu.poll() is None:
-                emu.kill()
-                emu.communicate()
-            tcu.send_signal(signal.SIGTERM)
+                emu.send_signal(signal.SIGTERM)
+            _out, emu_err = emu.communicate(timeout=120)
             _out, err = tcu.communicate(timeout=60)
             time.sleep(0.2)
             dump.send_signal(signal.SIGINT)
             dump.wait(timeout=10)
-    print(f"states seen: {sorted(states)}; {err.strip().splitlines()[-1] if err.strip() else ''}")
+    if failure is not None:
+        # inside the sandbox, what the nodes printed is what explains a failure
+        raise AssertionError(
+            f"{failure!r}\n--- tcu -v (tail) ---\n{_tail(err)}\n--- plant-emulator -v (tail) ---\n{_tail(emu_err)}"
+        ) from failure
+    print(
+        f"states seen: {sorted(states)}; routine started at {started_at:.2f} s simulated;\n"
+        f"{_tail(err, 1)}\n{_tail(emu_err, 1)}"
+    )
     assert tcu.returncode == 0, err
     frames = list(read_log(dump_path))
     requests = [m for m in frames if m.arbitration_id == 0x7E1]
