@@ -44,6 +44,7 @@ from tcc_shared.physics.linear_model import discretize, physical_form
 from tcc_shared.physics.params import NominalModel
 from tcc_shared.units import RAD_S_PER_RPM
 from tcu.controllers.design import observer_gain
+from tcu.controllers.output_stage import line_torque
 
 CALIBRATION_LAG = 3.0
 """s, the lag with which the residual observer follows the TCU's learned clutch calibration."""
@@ -140,7 +141,7 @@ class ResidualMonitor:
         self.tick = tick
         clutch = nominal.clutch
         self.torque_per_pa = clutch.torque_per_newton * clutch.piston_area
-        self.kiss = clutch.spring_force / clutch.piston_area
+        self.kiss = self.nominal_kiss = clutch.spring_force / clutch.piston_area
         self.lag = nominal.actuator.time_constant + nominal.actuator.delay
         self._lag_a = min(1.0, tick / self.lag)
         self._filter_a = min(1.0, config.filter_pole * tick)
@@ -197,7 +198,7 @@ class ResidualMonitor:
         if not (math.isfinite(wp) and math.isfinite(wt) and math.isfinite(pressure)):
             self.judged = False
             return True
-        target = max(pressure - self.kiss, 0.0) * self.torque_per_pa
+        target = line_torque(pressure, self.torque_per_pa, self.kiss, self.nominal_kiss)
         # the observer is discretised for one sample per tick: across a gap (a stalled or overrunning TCU
         # that skipped samples) its prediction is void, so it restarts on the measurement and settles again
         gap = now - self.last_time > GAP_TICKS * self.tick

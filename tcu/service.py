@@ -142,8 +142,10 @@ class TcuCore:
         counters.flood_windows = self.rx.floods
         self.slip_target = target
         thermal = self.thermal
-        # the torque the clutch line gives at the pressure in force, at the measured slip: its heat
-        if thermal is not None and thermal.step(stage.capacity(self.pressure), inputs.omega_p - inputs.omega_t, dt):
+        # the torque the clutch line gives at the pressure in force (never below 0), at the measured slip: its heat
+        if thermal is not None and thermal.step(
+            max(stage.capacity(self.pressure), 0.0), inputs.omega_p - inputs.omega_t, dt
+        ):
             faults |= Fault.CLUTCH_OVERLOAD
             enabled = False
             counters.clutch_overloads = thermal.overloads

@@ -3,6 +3,7 @@ known engine torque causes (not on an unknown load), both bounded, frozen when t
 calibration file; the learned calibration reaches the output stage in closed loop."""
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -264,3 +265,27 @@ def test_closed_loop_the_learned_level_leaves_no_steady_error_on_the_kfactor_pla
     at_once = runner.run_closed_loop(spec).metrics["steady_mean_rpm"]
     assert abs(bumpless) < 1.0
     assert abs(at_once) > 2.0
+
+
+@pytest.mark.parametrize("controller", ["idobc", "ddobc"])
+def test_closed_loop_a_light_load_below_the_learned_kiss_point_keeps_the_observers_loop(controller, tmp_path):
+    """At 2200 RPM and 80 RPM of slip on a 30 %-mismatched plant the engine gives ~10 N·m and the clutch
+    ~6 N·m at ~52 kPa, while the TCU's K-factor map is off by more than that: the level learns an apparent
+    kiss point near 83 kPa, above the pressure the clutch runs at.  With the line flat below it, the
+    observers lost the pressure's effect and the slip sank ~17 RPM below its target for seconds (5 Hz-LP
+    RMS 4.6 / 3.8 RPM); with the line linear down to the nominal kiss point, the hold is as without
+    adaptation."""
+    import json
+
+    import plant_emulator
+    from tcc_tools.runner import RunSpec, run_closed_loop
+
+    scenario = json.loads((Path(plant_emulator.__file__).parent / "scenarios" / "hold.json").read_text())
+    scenario.update(name="light-load", initial_pump_rpm=2200, initial_slip_rpm=250, slip_target=[[0.0, 80]])
+    path = tmp_path / "light-load.json"
+    path.write_text(json.dumps(scenario))
+    r = run_closed_loop(RunSpec(controller=controller, scenario=str(path), mismatch_pct=30, seed=11), keep_nodes=True)
+    assert r.tcu is not None
+    assert r.tcu.calibration.kiss_pa > 1.4 * 50e3  # the case: an apparent kiss point far above the nominal
+    assert r.metrics["steady_rms_lp_rpm"] < 1.0
+    assert abs(r.metrics["steady_mean_rpm"]) < 0.3

@@ -4,7 +4,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from tcc_shared.physics.params import ClutchParams
-from tcu.controllers.output_stage import OutputStage
+from tcu.controllers.output_stage import OutputStage, line_torque
 from tcu.controllers.slip import make_slip_controller
 from tcu.faults import Fault
 
@@ -41,6 +41,32 @@ def test_inverse_of_2_5():
     assert c.torque_per_newton * (c.piston_area * p - c.spring_force) == 72.0 or math.isclose(
         c.torque_per_newton * (c.piston_area * p - c.spring_force), 72.0
     )
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.floats(0.5, 1.6),
+    st.floats(0.0, 3.0),
+    st.floats(0.0, 15e5),
+)
+def test_the_line_is_the_inverse_of_the_pressure_it_commands(gain_ratio, kiss_ratio, pressure):
+    """capacity() inverts torque_to_pressure() wherever the stage may command a pressure in slip above the
+    nominal kiss point, is the nominal (2.5) with max(p - kiss, 0) when the kiss point in use is at or below
+    the nominal, and never rises as the pressure falls."""
+    c = ClutchParams()
+    stage = OutputStage(c)
+    k, kiss0 = stage.nominal_gain * gain_ratio, stage.nominal_stroke
+    kiss = kiss0 * kiss_ratio
+    stage.calibrate(k, kiss)
+    torque = stage.capacity(pressure)
+    if kiss <= kiss0:
+        assert torque == max(pressure - kiss, 0.0) * k
+    else:
+        assert torque == (max(pressure, kiss0) - kiss) * k  # linear down to the nominal kiss point
+    if pressure >= min(kiss, kiss0):
+        assert math.isclose(stage.torque_to_pressure(torque), pressure, rel_tol=1e-9, abs_tol=1e-6)
+    assert stage.capacity(pressure * 0.9) <= torque
+    assert line_torque(pressure, k, kiss, kiss0) == torque
 
 
 def test_nan_measurement_gives_safe_output_and_fault_flag():

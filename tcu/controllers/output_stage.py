@@ -45,6 +45,18 @@ class StageOutput:
     """The request was NaN/inf: the output went to 0 Pa."""
 
 
+def line_torque(pressure: float, torque_per_pa: float, kiss_pa: float, nominal_kiss_pa: float) -> float:
+    """The clutch line's torque (2.5) ``T = k (p - p_kiss)`` at ``pressure`` Pa, N·m (tanh = 1).
+
+    Zero below the kiss point ``kiss_pa``; when a learned apparent kiss point lies above the nominal one
+    ``nominal_kiss_pa``, linear down to the nominal one and constant (negative) below it.  Such a kiss
+    point carries the torque balance's additive errors (:mod:`tcu.controllers.adaptation`): at a light
+    load the clutch runs below it with its piston stroked and its torque still following the pressure, and
+    a line flat there would hide the pressure's effect from the disturbance observers and the residual."""
+    floor = nominal_kiss_pa if kiss_pa > nominal_kiss_pa else kiss_pa
+    return ((pressure if pressure > floor else floor) - kiss_pa) * torque_per_pa
+
+
 class OutputStage:
     """Pure object; ``step(torque_request, dt)``."""
 
@@ -96,8 +108,10 @@ class OutputStage:
         return self.p_stroke + torque / self._k
 
     def capacity(self, pressure: float) -> float:
-        """Capacity of (2.5) at ``pressure`` Pa, N·m (tanh = 1)."""
-        return max(pressure - self.p_stroke, 0.0) * self._k
+        """The line's torque of (2.5) at ``pressure`` Pa, N·m (tanh = 1): the inverse of
+        :meth:`torque_to_pressure`, what the controller's model is told the clutch applies
+        (:func:`line_torque`)."""
+        return line_torque(pressure, self._k, self.p_stroke, self.nominal_stroke)
 
     def step(self, torque_request: float, dt: float, drive: bool = True) -> StageOutput:
         """Pressure for ``torque_request`` N·m after ``dt`` s; ``drive`` (slip >= 0) opens the band below
