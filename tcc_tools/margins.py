@@ -187,8 +187,14 @@ PM_TARGET = 45.0
 nominal model with the nominal actuator.  45 deg keeps the closed loop's overshoot near 25 %."""
 GM_TARGET = 6.0
 
-OBSERVER_SPREAD = (1.0, 1.1, 1.2, 1.3, 1.4)
-"""D-DOBC's five observer poles as multiples of its slowest (distinct poles for the placement)."""
+OBSERVER_SPREAD = (1.0, 1.1, 1.2, 1.3, 10.0)
+"""D-DOBC's five observer poles as multiples of its slowest: four together (distinct for the placement)
+and one a decade faster.  With all five together the observer filters both measured speeds inside the
+loop's band and the rule stops at 15.0 rad/s of crossover; one fast pole lets the observer follow the
+measurements in one direction nearly as they come, and the same rule reaches 24.2 rad/s with 52 deg of
+phase margin (the crossover saturates above: 25.7 rad/s at 20x, 26.2 at 80x).  10x keeps that pole
+(~140 rad/s, 22 Hz) below the firing line at the design point (4 cylinders at 1450 RPM: 48 Hz), so the
+firing ripple stays out of the estimate."""
 
 
 def _observer(v: float) -> dict[str, object]:

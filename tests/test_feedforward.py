@@ -91,3 +91,16 @@ def test_defaults_meet_the_margin_rule_and_are_the_fastest_that_do(name):
     current = -current[0] if isinstance(current, tuple) else current
     designed = -designed[0] if isinstance(designed, tuple) else designed
     assert current == pytest.approx(designed, rel=0.06)
+
+
+def test_ddobc_one_fast_observer_pole_buys_loop_bandwidth_within_the_rule():
+    """(4.5) D-DOBC's observer with its five poles together filters both measured speeds inside the loop's
+    band: the rule stops at ~15 rad/s of crossover there.  With one pole a decade faster (the default,
+    :data:`tcc_tools.margins.OBSERVER_SPREAD`) the same rule gives a loop ~1.6x faster with more phase."""
+    default = margins("ddobc")
+    poles_together = tuple(-12.15 * k for k in (1.0, 1.1, 1.2, 1.3, 1.4))
+    together = margins("ddobc", config=ControllerConfig(observer_poles=poles_together))
+    assert together.phase_margin_deg >= 44.5 and together.gain_margin_db >= 5.9  # the earlier design met the rule
+    assert default.phase_margin_deg >= 44.5 and default.gain_margin_db >= 5.9
+    assert default.crossover_rad_s >= 1.5 * together.crossover_rad_s
+    assert default.phase_margin_deg > together.phase_margin_deg

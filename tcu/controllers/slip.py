@@ -70,9 +70,10 @@ class ControllerConfig:
     slip_pole: float = 13.0
     """rad/s, closed-loop slip pole of the state-feedback designs: the fastest that gives I-DOBC 45 deg
     of phase margin on the nominal model with the nominal actuator (``tcc-study margins --design``)."""
-    observer_poles: tuple[float, ...] = (-12.0, -13.2, -14.4, -15.6, -16.8)
+    observer_poles: tuple[float, ...] = (-13.8, -15.18, -16.56, -17.94, -138.0)
     """D-DOBC augmented observer poles, rad/s (5 = 3 states + 2 disturbances): the fastest set (slowest
-    pole x 1.0..1.4) that gives 45 deg of phase margin with the slip pole above (same rule)."""
+    pole x 1.0, 1.1, 1.2, 1.3 and one pole 10x faster, :data:`tcc_tools.margins.OBSERVER_SPREAD`) that
+    gives 45 deg of phase margin and 6 dB of gain margin with the slip pole above (same rule)."""
     uio_rates: tuple[float, ...] = (100.0, 100.0)
     """I-DOBC UIO error rates of the measured directions, 1/s."""
     svf_pole: float = 50.0
