@@ -202,7 +202,7 @@ def cmd_margins(args: argparse.Namespace) -> int:
         print(f"design rule: the fastest loop with >= {GM_TARGET:g} dB and >= {PM_TARGET:g} deg (DA-DOPC: gain only)")
         for design in KNOBS:
             value, m = design_bandwidth(design)
-            knob = ", ".join(f"{k} = {v}" for k, v in KNOBS[design][0](round(value, 2)).items())
+            knob = ", ".join(f"{k} = {_rounded(v)}" for k, v in KNOBS[design][0](round(value, 2)).items())
             pm = PM_RULE.get(design, PM_TARGET)
             print(
                 f"  {design:<6} {knob}: crossover {m.crossover_rad_s:.1f} rad/s, PM {m.phase_margin_deg:.1f} deg "
@@ -396,6 +396,13 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--list", action="store_true", help="the default; kept for the documented spelling")
     f.set_defaults(func=cmd_faults)
     return p
+
+
+def _rounded(value: object) -> object:
+    """A knob's value for print: a tuple of poles to 4 significant digits (no float noise), else as is."""
+    if isinstance(value, tuple):
+        return tuple(float(f"{v:.4g}") for v in value)
+    return value
 
 
 def main(argv: Sequence[str] | None = None) -> int:
