@@ -104,9 +104,13 @@ class ControllerConfig:
     ramping load leaves behind a constant-disturbance observer; well below the slip pole."""
     feedforward: bool = True
     """ENGINE_TORQUE as a measured disturbance (feed-forward) in every controller."""
-    feedforward_lead: bool = False
-    """Extrapolate ENGINE_TORQUE by ``torque_signal_latency`` (off by default: it trims the slip's rise
-    during a tip-in but deepens the dip after it, where the driveline's torsional mode rings)."""
+    feedforward_lead: bool | None = None
+    """Extrapolate ENGINE_TORQUE by ``torque_signal_latency``; None: by the controller's structure
+    (:data:`LEAD_BY_DEFAULT`).  Where the engine torque is a pure feed-forward (the PI's T_ff, DA-DOPC's
+    cancellation of its change) nothing else makes up for the signal's latency, and the lead does.  In
+    I-DOBC and D-DOBC it is a known input of the observer: while the reported torque lags, the speeds
+    already move the disturbance estimate by the torque not yet reported, so a lead on top counts the
+    latency twice (the slip's dip after a tip-in deepens on the nominal plant)."""
     torque_signal_latency: float = 0.025
     """s, how late ENGINE_TORQUE reports the engine's torque: the ECM torque model's lag (~20 ms) plus half
     its 10 ms cycle -- a calibration of the powertrain CAN signal, from the ECM's specification."""
@@ -138,6 +142,8 @@ class ControllerConfig:
                 raise ConfigError(f"controller config: {name} must be a finite positive number, got {v!r}")
         if not (math.isfinite(self.actuator_lead) and 0.05 <= self.actuator_lead <= 1.0):
             raise ConfigError("controller config: actuator_lead must be within 0.05..1")
+        if self.feedforward_lead not in (None, True, False):
+            raise ConfigError("controller config: feedforward_lead must be True, False or None (by controller)")
         if not (math.isfinite(self.torque_signal_latency) and 0.0 <= self.torque_signal_latency <= 0.5):
             raise ConfigError("controller config: torque_signal_latency must be within 0..0.5 s")
         if not (math.isfinite(self.integral_pole) and self.integral_pole >= 0.0):
@@ -165,6 +171,10 @@ class ControllerConfig:
         if not (math.isfinite(self.firing_notch_q) and 0.3 <= self.firing_notch_q <= 20.0):
             raise ConfigError("controller config: firing_notch_q must be within 0.3..20")
 
+
+LEAD_BY_DEFAULT: frozenset[str] = frozenset({"pi", "dopc"})
+"""Controllers whose engine-torque feed-forward is led by the signal's latency when
+:attr:`ControllerConfig.feedforward_lead` is None (a plug-in's is not)."""
 
 PHYSICAL_W: FloatArray = np.array([[1.0, 0.0], [0.0, 1.0], [0.0, 0.0]])
 
@@ -447,6 +457,11 @@ class SlipController:
         return value if math.isfinite(value) else 0.0
 
 
+def _leads(name: str, cfg: ControllerConfig) -> bool:
+    """Whether controller ``name`` leads its engine-torque feed-forward (:attr:`ControllerConfig.feedforward_lead`)."""
+    return cfg.feedforward_lead if cfg.feedforward_lead is not None else name in LEAD_BY_DEFAULT
+
+
 def make_slip_controller(
     name: str,
     nominal: NominalModel | None = None,
@@ -485,7 +500,7 @@ def make_slip_controller(
         actuator=ActuatorModel(act),
         adaptation=adaptation,
         feedforward=cfg.feedforward,
-        lead_time=cfg.torque_signal_latency if cfg.feedforward_lead else 0.0,
+        lead_time=cfg.torque_signal_latency if _leads(name, cfg) else 0.0,
         ff_gain=ff_gain,
         lead=ActuatorLead(act.time_constant, cfg.actuator_lead) if cfg.actuator_lead < 1.0 else None,
         bumpless_calibration=cfg.bumpless_calibration,
