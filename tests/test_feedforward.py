@@ -7,7 +7,6 @@ import math
 import numpy as np
 import pytest
 
-from tcc_shared.errors import ConfigError
 from tcc_shared.physics.linear_model import physical_form
 from tcc_tools.margins import KNOBS, design_bandwidth, margins
 from tcu.controllers.core import equilibrium_state
@@ -107,39 +106,40 @@ def test_ddobc_one_fast_observer_pole_buys_loop_bandwidth_within_the_rule():
     assert default.phase_margin_deg > together.phase_margin_deg
 
 
-def test_feedforward_lead_by_structure_and_overridable():
-    """The lead on ENGINE_TORQUE by its latency: on by default where the engine torque is a pure feed-forward
-    (PI, DA-DOPC), off where it is a known input of a disturbance observer (I-DOBC, D-DOBC); True/False force
-    it, anything else is a one-line ConfigError."""
+def test_feedforward_lead_where_each_structure_uses_the_engine_torque():
+    """The lead on ENGINE_TORQUE by its latency: inside the known input of observer and regulator in the DOBCs,
+    on the feed-forward torque in the PI and DA-DOPC; ``feedforward_lead=False`` turns it off."""
     latency = ControllerConfig().torque_signal_latency
     for name in CONTROLLERS:
-        expected = latency if name in ("pi", "dopc") else 0.0
-        assert make_slip_controller(name).lead_time == expected
-        assert make_slip_controller(name, config=ControllerConfig(feedforward_lead=True)).lead_time == latency
+        ctrl = make_slip_controller(name)
+        assert ctrl.lead_time == latency
+        assert ctrl.lead_in_known_input == (name in ("idobc", "ddobc"))
         assert make_slip_controller(name, config=ControllerConfig(feedforward_lead=False)).lead_time == 0.0
-    with pytest.raises(ConfigError, match="feedforward_lead"):
-        ControllerConfig(feedforward_lead="yes")  # type: ignore[arg-type]
 
 
-def _tipin_peak(name: str, lead: bool | None) -> float:
+def _tipin_peak(name: str, lead: bool, in_known_input: bool | None = None) -> float:
     from unittest.mock import patch
 
     import tcc_tools.runner as runner
+    import tcu.controllers.slip as slip
 
     base = runner.ControllerConfig
+    kinds = slip.LEAD_IN_KNOWN_INPUT if in_known_input is None else frozenset({name} if in_known_input else ())
 
     def config(**kw):
         return base(**kw, feedforward_lead=lead)
 
-    with patch.object(runner, "ControllerConfig", config):
-        m = runner.run_closed_loop(
-            runner.RunSpec(controller=name, scenario="hold", duration=6.0, disturbances=("tipin",))
-        )
+    with patch.object(runner, "ControllerConfig", config), patch.object(slip, "LEAD_IN_KNOWN_INPUT", kinds):
+        spec = runner.RunSpec(controller=name, scenario="hold", duration=6.0, disturbances=("tipin",))
+        m = runner.run_closed_loop(spec)
     return float(m.metrics["event_peak_dev_lp_rpm"])
 
 
-def test_feedforward_lead_helps_a_pure_feedforward_and_would_count_twice_in_an_observer():
+def test_feedforward_lead_helps_a_pure_feedforward_and_an_observer_only_inside_its_model():
     """A 30 N·m tip-in on the nominal plant (lockstep, seed 0): the lead lowers the PI's 5 Hz-LP peak; in
-    D-DOBC, whose observer already answers the torque not yet reported, it raises it."""
+    D-DOBC it lowers it led inside the known input, and raises it put on the request (the observer already
+    answers the torque not yet reported: the latency counted twice)."""
     assert _tipin_peak("pi", True) < 0.8 * _tipin_peak("pi", False)
-    assert _tipin_peak("ddobc", True) > _tipin_peak("ddobc", False)
+    without = _tipin_peak("ddobc", False)
+    assert _tipin_peak("ddobc", True) < 0.8 * without
+    assert _tipin_peak("ddobc", True, in_known_input=False) > without

@@ -104,13 +104,13 @@ class ControllerConfig:
     ramping load leaves behind a constant-disturbance observer; well below the slip pole."""
     feedforward: bool = True
     """ENGINE_TORQUE as a measured disturbance (feed-forward) in every controller."""
-    feedforward_lead: bool | None = None
-    """Extrapolate ENGINE_TORQUE by ``torque_signal_latency``; None: by the controller's structure
-    (:data:`LEAD_BY_DEFAULT`).  Where the engine torque is a pure feed-forward (the PI's T_ff, DA-DOPC's
-    cancellation of its change) nothing else makes up for the signal's latency, and the lead does.  In
-    I-DOBC and D-DOBC it is a known input of the observer: while the reported torque lags, the speeds
-    already move the disturbance estimate by the torque not yet reported, so a lead on top counts the
-    latency twice (the slip's dip after a tip-in deepens on the nominal plant)."""
+    feedforward_lead: bool = True
+    """Extrapolate ENGINE_TORQUE by ``torque_signal_latency``, where the controller uses it: in I-DOBC and
+    D-DOBC inside the known input ``w`` of observer and regulator (:data:`LEAD_IN_KNOWN_INPUT`), in the PI
+    and DA-DOPC on the feed-forward torque.  In a DOBC a lead on the request alone would count the latency
+    twice -- while the reported torque lags, the speeds move the disturbance estimate by the torque not yet
+    reported -- whereas led inside ``w`` the observer's model and the plant agree.  A plug-in's
+    feed-forward is its own (no lead)."""
     torque_signal_latency: float = 0.025
     """s, how late ENGINE_TORQUE reports the engine's torque: the ECM torque model's lag (~20 ms) plus half
     its 10 ms cycle -- a calibration of the powertrain CAN signal, from the ECM's specification."""
@@ -142,8 +142,6 @@ class ControllerConfig:
                 raise ConfigError(f"controller config: {name} must be a finite positive number, got {v!r}")
         if not (math.isfinite(self.actuator_lead) and 0.05 <= self.actuator_lead <= 1.0):
             raise ConfigError("controller config: actuator_lead must be within 0.05..1")
-        if self.feedforward_lead not in (None, True, False):
-            raise ConfigError("controller config: feedforward_lead must be True, False or None (by controller)")
         if not (math.isfinite(self.torque_signal_latency) and 0.0 <= self.torque_signal_latency <= 0.5):
             raise ConfigError("controller config: torque_signal_latency must be within 0..0.5 s")
         if not (math.isfinite(self.integral_pole) and self.integral_pole >= 0.0):
@@ -172,9 +170,9 @@ class ControllerConfig:
             raise ConfigError("controller config: firing_notch_q must be within 0.3..20")
 
 
-LEAD_BY_DEFAULT: frozenset[str] = frozenset({"pi", "dopc"})
-"""Controllers whose engine-torque feed-forward is led by the signal's latency when
-:attr:`ControllerConfig.feedforward_lead` is None (a plug-in's is not)."""
+LEAD_IN_KNOWN_INPUT: frozenset[str] = frozenset({"idobc", "ddobc"})
+"""Controllers whose ENGINE_TORQUE lead goes into the cores' known input ``w`` (the others': onto the
+feed-forward torque), :attr:`ControllerConfig.feedforward_lead`."""
 
 PHYSICAL_W: FloatArray = np.array([[1.0, 0.0], [0.0, 1.0], [0.0, 0.0]])
 
@@ -257,7 +255,8 @@ class SlipController:
       known input ``w`` (observer and regulator), the PI adds ``T_e - T_pump(omega_p, omega_p - s*)``.
       While the signal is invalid the last valid value is held, so a change then reaches the
       disturbance estimate instead (estimation alone); before any valid value ``w = 0``.
-    * A lead of ``lead_time`` (ENGINE_TORQUE's latency) on the feed-forward, and the actuator lead
+    * A lead of ``lead_time`` (ENGINE_TORQUE's latency) on the engine torque -- inside the known input
+      ``w`` with ``lead_in_known_input`` (the DOBCs), on the feed-forward torque otherwise -- and the actuator lead
       :class:`ActuatorLead` on the whole request: the loop is designed for the actuator the thesis leaves
       out (margins: :mod:`tcc_tools.margins`).
     * The observers integrate the clutch torque the actuator model predicts, not the command.
@@ -285,6 +284,8 @@ class SlipController:
     adaptation: ClutchAdaptation | None = None
     feedforward: bool = True
     lead_time: float = 0.0
+    lead_in_known_input: bool = False
+    """Add the lead to the cores' known input ``w`` (observer and regulator) instead of the request."""
     ff_gain: float = 1.0
     """Steady clutch torque per N·m of engine torque in the core's law (the lead's gain)."""
     lead: ActuatorLead | None = None
@@ -354,7 +355,8 @@ class SlipController:
         return max(self._te - self.capacity_map.pump_torque(omega_p, omega_p - slip_target), 0.0)
 
     def _lead(self, engine_torque: float, dt: float) -> float:
-        """Feed-forward of the engine torque ``lead_time`` ahead, N·m (0 while invalid or steady).
+        """How much the engine torque will have moved ``lead_time`` ahead of its last report, N·m of
+        engine torque (0 while invalid or steady).
 
         ENGINE_TORQUE is a staircase (one value per ``torque_cycle``) that lags the engine by the ECM's
         torque model; the slope between its last two values, held for at most 1.5 cycles, extrapolates
@@ -368,7 +370,7 @@ class SlipController:
             self._te_sample, self._te_age = engine_torque, 0.0
         if self._te_age > 1.5 * self.torque_cycle:
             self._te_slope = 0.0  # no new value for 1.5 cycles: the signal is steady
-        lead = self.ff_gain * self._te_slope * (self._te_age + self.lead_time)
+        lead = self._te_slope * (self._te_age + self.lead_time)
         self._te_age += dt
         return lead
 
@@ -395,6 +397,12 @@ class SlipController:
             if te_valid:
                 self._te = engine_torque
             w = self._w()
+            ahead = self._lead(engine_torque, dt)
+            if self.lead_in_known_input:
+                w += ahead  # (4.9)-(4.11) and the observers take the torque as it will be reported
+                ff = 0.0
+            else:
+                ff = self.ff_gain * ahead
             if self._kernel:
                 u0 = self.core.step_floats((omega_p, omega_t), (slip_target,), (self._applied,), self._limit, dt, w)[0]
             else:
@@ -407,7 +415,6 @@ class SlipController:
                     w=w,
                 )
                 u0 = float(u[0])
-            ff = self._lead(engine_torque, dt)
             if self._is_pi:
                 ff += self._pi_feedforward(omega_p, slip_target)
             request = u0 + ff
@@ -457,11 +464,6 @@ class SlipController:
         return value if math.isfinite(value) else 0.0
 
 
-def _leads(name: str, cfg: ControllerConfig) -> bool:
-    """Whether controller ``name`` leads its engine-torque feed-forward (:attr:`ControllerConfig.feedforward_lead`)."""
-    return cfg.feedforward_lead if cfg.feedforward_lead is not None else name in LEAD_BY_DEFAULT
-
-
 def make_slip_controller(
     name: str,
     nominal: NominalModel | None = None,
@@ -500,7 +502,8 @@ def make_slip_controller(
         actuator=ActuatorModel(act),
         adaptation=adaptation,
         feedforward=cfg.feedforward,
-        lead_time=cfg.torque_signal_latency if _leads(name, cfg) else 0.0,
+        lead_time=cfg.torque_signal_latency if cfg.feedforward_lead and name in CONTROLLERS else 0.0,
+        lead_in_known_input=name in LEAD_IN_KNOWN_INPUT,
         ff_gain=ff_gain,
         lead=ActuatorLead(act.time_constant, cfg.actuator_lead) if cfg.actuator_lead < 1.0 else None,
         bumpless_calibration=cfg.bumpless_calibration,
