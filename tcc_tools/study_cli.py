@@ -77,6 +77,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             "torque_per_pa": cal.torque_per_pa,
             "kiss_kpa": cal.kiss_pa / 1e3,
             "updates": cal.updates,
+            "reference_lag_s": cal.reference_lag,
         }
         if args.calibration:
             cal.save(args.calibration)
@@ -115,6 +116,11 @@ def cmd_run(args: argparse.Namespace) -> int:
             print(
                 f"  clutch calibration   {learned['torque_per_pa'] * 1e4:.3f}e-4 N·m/Pa, kiss "
                 f"{learned['kiss_kpa']:.1f} kPa ({learned['updates']} updates)"
+                + (
+                    f", target-ramp lag {learned['reference_lag_s'] * 1e3:.0f} ms"
+                    if learned.get("reference_lag_s") is not None
+                    else ""
+                )
                 + (f" -> {args.calibration}" if args.calibration else "")
             )
         if m.get("rejected_frames"):

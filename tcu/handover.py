@@ -67,6 +67,8 @@ class Handover:
             self.since = now
             self.target = slip
             self.controller.reset(omega_p, omega_t, stage.pressure, torque)
+            if self.controller.reference_lead is not None:
+                self.controller.reference_lead.reset()
             return True
         return False
 
@@ -82,10 +84,22 @@ class Handover:
         plausible: bool = True,
     ) -> Fault:
         """CONTROL: one controller step towards the reference; returns the controller's faults.  Without
-        ``plausible`` (the model residual is not quiet) the adaptation does not learn."""
+        ``plausible`` (the model residual is not quiet) the adaptation does not learn.  Once the entry ramp
+        is done the tester's target is led by the loop's lag while it ramps (the controller's
+        ``reference_lead``), which learns while nothing but an invalid engine torque is faulted and the
+        output was not saturated."""
+        ctrl = self.controller
+        slip = omega_p - omega_t
         reference = self.reference(target, dt)
-        learn = plausible and self.may_learn(now, omega_p - omega_t, target, faults)
-        return self.controller.step(omega_p, omega_t, reference, torque, dt, learn).faults
+        lead = ctrl.reference_lead
+        if lead is not None:
+            entered = self.target is None
+            quiet = entered and plausible and not faults & _NOT_TORQUE and not ctrl.record.saturation
+            ahead = lead.step(target, slip, dt, quiet)
+            if entered:
+                reference += ahead
+        learn = plausible and self.may_learn(now, slip, target, faults)
+        return ctrl.step(omega_p, omega_t, reference, torque, dt, learn).faults
 
     def predicted(self, slip: float, dt: float) -> float:
         """Slip ``entry_lead`` s ahead, from the low-passed slip and its low-passed rate (rad/s)."""

@@ -14,6 +14,8 @@ frames and timestamps come in, frames go out; the scheduler owns the clock and t
 
 from __future__ import annotations
 
+import dataclasses
+
 import can
 
 from tcc_shared.contract.codec import Classification, Contract, Receiver
@@ -51,6 +53,8 @@ class TcuCore:
             config.controller, config.nominal, config.control, config.calibration
         )
         self.controller.torque_cycle = contract.spec("ENGINE_TORQUE").cycle_time
+        if self.controller.reference_lead is not None:
+            self.controller.reference_lead.staircase.cycle = contract.spec("TESTER_REQUEST").cycle_time
         self.handover = Handover(config, self.controller)
         self.out = TcuFrames(contract, config.tick, self.controller, self.rx, config.secoc_keys)
         self.tx = self.out.tx
@@ -190,12 +194,14 @@ class TcuCore:
 
     @property
     def calibration(self) -> Calibration:
-        """The clutch calibration in use (learned or stored), to save across runs."""
-        ad = self.controller.adaptation
-        if ad is not None:
-            return ad.calibration
-        st = self.controller.stage
-        return Calibration(st.torque_per_pa, st.p_stroke)
+        """The clutch calibration in use (learned or stored) with the reference lead's lag, to save across
+        runs."""
+        ctrl = self.controller
+        lead = ctrl.reference_lag
+        if ctrl.adaptation is not None:
+            return dataclasses.replace(ctrl.adaptation.calibration, reference_lag=lead)
+        st = ctrl.stage
+        return Calibration(st.torque_per_pa, st.p_stroke, reference_lag=lead)
 
     def shutdown_frames(self, now: float) -> list[can.Message]:
         """Frames for an orderly stop: pressure 0 in OPEN mode and a final status frame."""

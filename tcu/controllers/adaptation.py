@@ -52,6 +52,8 @@ from tcc_shared.physics.converter import CapacityMap
 GAIN_BAND = (0.5, 1.6)
 """Learned torque per Pa, relative to the nominal: wider than a lining's 20-30 % so the bound only
 catches a wrong fit."""
+MAX_REFERENCE_LAG = 0.3
+"""s, the largest slip-loop lag a calibration may carry (:attr:`tcu.controllers.reference.ReferenceLead.MAX_LAG`)."""
 KISS_BAND = (0.0, 3.0)
 """Learned (apparent) kiss pressure, relative to the nominal: the kiss point's tolerance plus the
 additive torque errors at the operating point, up to about 60 N·m on the nominal clutch."""
@@ -67,12 +69,20 @@ class Calibration:
     """Pa."""
     updates: int = 0
     """Regression updates it is based on (0: the nominal)."""
+    reference_lag: float | None = None
+    """s, the slip loop's learned lag behind a target ramp (:class:`tcu.controllers.reference.ReferenceLead`);
+    None: not learned yet (the nominal loop's is used)."""
 
     def to_json(self) -> str:
-        return json.dumps(
-            {"format": 1, "torque_per_pa": self.torque_per_pa, "kiss_kpa": self.kiss_pa / 1e3, "updates": self.updates},
-            indent=2,
-        )
+        raw: dict[str, float | int] = {
+            "format": 1,
+            "torque_per_pa": self.torque_per_pa,
+            "kiss_kpa": self.kiss_pa / 1e3,
+            "updates": self.updates,
+        }
+        if self.reference_lag is not None:
+            raw["reference_lag_s"] = self.reference_lag
+        return json.dumps(raw, indent=2)
 
     @classmethod
     def load(
@@ -89,7 +99,13 @@ class Calibration:
             return nominal
         try:
             raw = json.loads(p.read_text())
-            cal = cls(float(raw["torque_per_pa"]), float(raw["kiss_kpa"]) * 1e3, int(raw.get("updates", 0)))
+            lag = raw.get("reference_lag_s")
+            cal = cls(
+                float(raw["torque_per_pa"]),
+                float(raw["kiss_kpa"]) * 1e3,
+                int(raw.get("updates", 0)),
+                None if lag is None else float(lag),
+            )
         except (OSError, ValueError, KeyError, TypeError, RecursionError) as exc:
             raise ConfigError(
                 f"calibration file {p}: not a tcc-hil calibration ({type(exc).__name__}: {exc})"
@@ -100,6 +116,9 @@ class Calibration:
         ):
             if not (math.isfinite(v) and lo * v0 <= v <= hi * v0):
                 raise ConfigError(f"calibration file {p}: {name} = {v:g} is outside {lo:g}..{hi:g} x nominal")
+        lag = cal.reference_lag
+        if lag is not None and not (math.isfinite(lag) and 0.0 <= lag <= MAX_REFERENCE_LAG):
+            raise ConfigError(f"calibration file {p}: reference_lag_s = {lag:g} is outside 0..{MAX_REFERENCE_LAG:g} s")
         return cal
 
     def save(self, path: str | Path) -> None:

@@ -20,6 +20,8 @@ Design choices (physical form, from the nominal model only -- never from the emu
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import Literal
@@ -37,6 +39,7 @@ from tcu.controllers.design import Cancellation
 from tcu.controllers.estimators import EstimatorKind
 from tcu.controllers.firing import FiringNotch
 from tcu.controllers.output_stage import OutputStage
+from tcu.controllers.reference import ReferenceLead, StaircaseSlope
 from tcu.faults import Fault
 
 ControllerName = Literal["idobc", "ddobc", "dopc", "pi"]
@@ -131,6 +134,12 @@ class ControllerConfig:
     """... and fades out linearly to none at this one (0 disables the notch)."""
     firing_notch_q: float = 1.0
     """Quality factor of the firing notch."""
+    reference_lead: bool = True
+    """Lead the tester's slip target by the loop's lag while it ramps, ``r + lag r'``
+    (:class:`tcu.controllers.reference.ReferenceLead`): the lag starts from the nominal closed loop's
+    (:func:`nominal_ramp_lag`) or a stored calibration's and is learned from the ramps."""
+    reference_lag_learning: float = 0.2
+    """s, how fast the reference lead's lag is learned (0: never; it stays at its start)."""
     kernels: bool = True
     """Run the cores' plain-float kernels (``step_floats``) in the 1 ms loop; ``False`` runs their numpy
     reference (``step`` on arrays).  They agree to rounding (``tests/test_controller_kernels.py``)."""
@@ -168,6 +177,8 @@ class ControllerConfig:
             )
         if not (math.isfinite(self.firing_notch_q) and 0.3 <= self.firing_notch_q <= 20.0):
             raise ConfigError("controller config: firing_notch_q must be within 0.3..20")
+        if not (math.isfinite(self.reference_lag_learning) and 0.0 <= self.reference_lag_learning <= 60.0):
+            raise ConfigError("controller config: reference_lag_learning must be within 0..60 s (0: no learning)")
 
 
 LEAD_IN_KNOWN_INPUT: frozenset[str] = frozenset({"idobc", "ddobc"})
@@ -298,17 +309,17 @@ class SlipController:
     """``b``, N·m: the level learned since the last reset, not yet handed to the core -- the sum of each
     update's change of the line's torque at the adaptation's operating pressure."""
 
+    reference_lead: ReferenceLead | None = None
+    """The tester's target led by the loop's learned lag (the shell, :class:`tcu.handover.Handover`, applies
+    it once the entry ramp is done); None: the target as it comes."""
+
     _applied: float = 0.0
     _limit: int = 0
     _te: float = math.nan
-    torque_cycle: float = 0.01
-    """s, ENGINE_TORQUE's cycle time (the shell sets it from the DBC)."""
-    _te_sample: float = math.nan
-    _te_slope: float = 0.0
-    _te_age: float = 0.0
     record: ControlRecord = field(default_factory=ControlRecord)
 
     def __post_init__(self) -> None:
+        self._te_stair = StaircaseSlope(0.01)
         self._slip_gain = float(-(SLIP_ROW @ self.model.B)[0])
         builtin = isinstance(self.core, (DDobcCore, IDobcCore, DopcCore, PiCore))
         self._kernel = builtin and self.core.kernel  # a plugged core has its own step only
@@ -317,6 +328,20 @@ class SlipController:
     @property
     def code(self) -> int:
         return CONTROLLER_CODES[self.name]
+
+    @property
+    def reference_lag(self) -> float | None:
+        """s, the reference lead's lag in use (None without a reference lead)."""
+        return None if self.reference_lead is None else self.reference_lead.lag
+
+    @property
+    def torque_cycle(self) -> float:
+        """s, ENGINE_TORQUE's cycle time (the shell sets it from the DBC; default 10 ms)."""
+        return self._te_stair.cycle
+
+    @torque_cycle.setter
+    def torque_cycle(self, value: float) -> None:
+        self._te_stair.cycle = value
 
     def reset(self, omega_p: float, omega_t: float, pressure: float, engine_torque: float = math.nan) -> None:
         """Bumpless start from measured speeds and the pressure currently applied."""
@@ -331,7 +356,7 @@ class SlipController:
             self.notch.reset(omega_p, omega_t)
         if math.isfinite(engine_torque):
             self._te = engine_torque
-        self._te_sample, self._te_slope, self._te_age = math.nan, 0.0, 0.0
+        self._te_stair.reset()
         w = self._w()
         y = np.array([omega_p, omega_t])
         u0 = np.array([self._applied])
@@ -360,19 +385,14 @@ class SlipController:
 
         ENGINE_TORQUE is a staircase (one value per ``torque_cycle``) that lags the engine by the ECM's
         torque model; the slope between its last two values, held for at most 1.5 cycles, extrapolates
-        it by its age plus ``lead_time``.  A filtered derivative would add its own lag to the lead."""
+        it by its age plus ``lead_time`` (:class:`~tcu.controllers.reference.StaircaseSlope`).  A filtered
+        derivative would add its own lag to the lead."""
+        stair = self._te_stair
         if not (self.feedforward and self.lead_time > 0.0 and math.isfinite(engine_torque)):
-            self._te_sample, self._te_slope, self._te_age = math.nan, 0.0, 0.0
+            stair.reset()
             return 0.0
-        if engine_torque != self._te_sample:
-            if math.isfinite(self._te_sample) and self._te_age > 0.0:
-                self._te_slope = (engine_torque - self._te_sample) / self._te_age
-            self._te_sample, self._te_age = engine_torque, 0.0
-        if self._te_age > 1.5 * self.torque_cycle:
-            self._te_slope = 0.0  # no new value for 1.5 cycles: the signal is steady
-        lead = self._te_slope * (self._te_age + self.lead_time)
-        self._te_age += dt
-        return lead
+        slope = stair.step(engine_torque, dt)
+        return slope * (stair.age + self.lead_time)
 
     def step(
         self,
@@ -493,6 +513,10 @@ def make_slip_controller(
         adaptation.reset(cal)
     act = nominal.actuator
     ff_gain = core.regulator.known_input_gain() if isinstance(core, (DDobcCore, IDobcCore)) else 1.0
+    reference_lead = None
+    if cfg.reference_lead:
+        prior = nominal_ramp_lag(name, nominal, cfg) if name in CONTROLLERS else 0.0
+        reference_lead = ReferenceLead(prior, learning_time=cfg.reference_lag_learning, lag=cal.reference_lag)
     return SlipController(
         name=name,
         core=core,
@@ -507,9 +531,62 @@ def make_slip_controller(
         ff_gain=ff_gain,
         lead=ActuatorLead(act.time_constant, cfg.actuator_lead) if cfg.actuator_lead < 1.0 else None,
         bumpless_calibration=cfg.bumpless_calibration,
+        reference_lead=reference_lead,
         notch=(
             FiringNotch(cfg.firings_per_rev, cfg.firing_notch_q, cfg.firing_notch_full_hz, cfg.firing_notch_max_hz)
             if cfg.firing_notch_max_hz > 0
             else None
         ),
     )
+
+
+RAMP_LAG_PUMP_RPM = 1450.0
+"""RPM: the operating point of :func:`nominal_ramp_lag` (the margins' design point, 40 RPM of slip)."""
+
+
+@functools.lru_cache(maxsize=64)
+def nominal_ramp_lag(name: ControllerName, nominal: NominalModel, config: ControllerConfig) -> float:
+    """The lag (s) by which controller ``name`` trails a slip-target ramp on the TCU's nominal model: the
+    reference lead's prior (:class:`tcu.controllers.reference.ReferenceLead`).
+
+    The controller object itself (adaptation off, no reference lead), settled at the design point, is
+    closed around the design model (2.31) discretised by zero-order hold, the nominal actuator (dead time
+    and lag) and one tick of transport; a ramp of the target at 1 rad/s^2 is run for 1 s and the lag read
+    at its end, ``(s - r) / |r'|``.  It is run as the difference of two copies of the controller, one
+    with the ramp and one without, so the model's deviation from the operating point is all that is
+    simulated (the controller is linear away from its limits).  Floored at 0: the PI's map-based
+    feed-forward leads the ramp on the design model, whose converter has too little slope against slip.
+    """
+    import copy
+
+    from tcc_shared.physics.linear_model import discretize
+
+    tick = 1e-3
+    cfg = dataclasses.replace(config, adaptation=False, reference_lead=False)
+    ctrl = make_slip_controller(name, nominal, cfg)
+    rpm = math.pi / 30.0
+    wp, wt, te, target = RAMP_LAG_PUMP_RPM * rpm, (RAMP_LAG_PUMP_RPM - 40.0) * rpm, 80.0, 40.0 * rpm
+    ctrl.reset(wp, wt, ctrl.stage.torque_to_pressure(60.0), te)
+    for _ in range(1000):  # estimators to their steady gains
+        ctrl.step(wp, wt, target, te, tick)
+    ramped = copy.deepcopy(ctrl)
+    model = physical_form(nominal)
+    Ad, Bd = discretize(model.A, model.B, tick)
+    b = Bd[:, 0]
+    act = nominal.actuator
+    a = math.exp(-tick / act.time_constant)
+    queue = [0.0] * (round(act.delay / tick) + 1)  # dead time and the transport tick
+    gain = ctrl.stage.torque_per_pa
+    x = np.zeros(3)
+    applied = 0.0
+    lag = 0.0
+    for k in range(1000):
+        y = model.C @ x
+        r = target - k * tick
+        p1 = ramped.step(wp + y[0], wt + y[1], r, te, tick).pressure
+        p0 = ctrl.step(wp, wt, target, te, tick).pressure
+        queue.append(gain * (p1 - p0))
+        applied = a * applied + (1.0 - a) * queue.pop(0)
+        x = Ad @ x + b * applied
+        lag = float((y[0] - y[1]) - (r - target))
+    return max(lag, 0.0) if math.isfinite(lag) else 0.0
