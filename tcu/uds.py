@@ -76,6 +76,7 @@ DID_TURBINE_SPEED = 0x0107
 DID_FAULTS = 0x0108
 DID_TARGET_IN_FORCE = 0x0109
 DID_CALIBRATION = 0x0110
+DID_REFERENCE_LAG = 0x0111
 DID_ACTIVE_SESSION = 0xF186
 DID_SOFTWARE_VERSION = 0xF195
 
@@ -373,6 +374,10 @@ class UdsServer:
             cal = core.calibration
             return struct.pack(">ffH", cal.torque_per_pa, cal.kiss_pa, min(cal.updates, 0xFFFF))
 
+        def reference_lag() -> bytes:
+            lag = core.controller.reference_lag
+            return b"\xff\xff" if lag is None else _u16(lag * 1e4)
+
         return {
             DID_TIME: lambda: _u32((core.last_time or 0.0) * 1e3),
             DID_SLIP: lambda: _i16((core.omega_p - core.omega_t) * RPM_PER_RAD_S * 10),
@@ -385,6 +390,7 @@ class UdsServer:
             DID_FAULTS: lambda: bytes([int(core.faults) & 0xFF]),
             DID_TARGET_IN_FORCE: lambda: _u16(core.slip_target * RPM_PER_RAD_S * 10),
             DID_CALIBRATION: calibration,
+            DID_REFERENCE_LAG: reference_lag,
             DID_ACTIVE_SESSION: lambda: bytes([self.session]),
             DID_SOFTWARE_VERSION: lambda: self.config.software_version.encode("ascii"),
         }

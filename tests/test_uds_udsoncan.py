@@ -58,6 +58,7 @@ def client_config(version="0.1.0"):
             0x0108: ">B",  # active fault flags
             0x0109: ">H",  # slip target in force, 0.1 RPM
             0x0110: CalibrationCodec,
+            0x0111: ">H",  # the slip loop's learned lag behind a target ramp, 0.1 ms
             0xF186: ">B",
             0xF195: udsoncan.AsciiCodec(len(version)),
         },
@@ -154,9 +155,11 @@ def test_udsoncan_session_reads_routine_dtc_and_clear(bench):
     client.tester_present()
     client.write_data_by_identifier(0x0102, 400)  # 40.0 RPM
     values = {
-        k: one(v) for k, v in client.read_data_by_identifier([0x0102, 0x0110, 0x0106]).service_data.values.items()
+        k: one(v)
+        for k, v in client.read_data_by_identifier([0x0102, 0x0110, 0x0106, 0x0111]).service_data.values.items()
     }
     assert values[0x0102] == 400 and values[0x0110]["kiss_pa"] > 0 and values[0x0106] / 4 > 1000
+    assert values[0x0111] == round(core.controller.reference_lag * 1e4)
     assert client.start_routine(0x0301).positive
 
     def slipping():
