@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from tcc_shared.errors import ConfigError
@@ -107,6 +107,7 @@ def test_the_level_moves_in_small_steps():
 
 @settings(max_examples=10, deadline=None)
 @given(st.floats(0.2, 5.0), st.floats(0.2, 4.0), st.floats(-0.8, 0.8), st.floats(-200.0, 200.0))
+@example(0.45, 1.7274025592419133, -0.6188245376328666, 30.0)  # offset / slope rounded past 3x the kiss point
 def test_stays_within_its_bands_whatever_the_data(gain_ratio, kiss_ratio, correlated, offset):
     """Any clutch, an unreported load that moves with the known torque and a standing one: bounded."""
     true = Calibration(gain_ratio * NOM.torque_per_pa, kiss_ratio * NOM.kiss_pa)

@@ -261,9 +261,9 @@ class ClutchAdaptation:
         self.offset -= min(max(gain * err, -step), step)
         self.level_var = (1.0 - gain) * var
         self._learn_slope(p, torque, te, dt)
-        self._clip()
+        kiss = self._clip()
         self.updates += 1
-        self.calibration = Calibration(self.slope, self.offset / self.slope, self.updates)
+        self.calibration = Calibration(self.slope, kiss, self.updates)
         return self.calibration
 
     def _learn_slope(self, p: float, torque: float, te: float, dt: float) -> None:
@@ -307,7 +307,9 @@ class ClutchAdaptation:
         self.slope = new_slope
         self.slope_updates += 1
 
-    def _clip(self) -> None:
+    def _clip(self) -> float:
+        """Hold slope and (apparent) kiss pressure inside their bands; returns the kiss pressure, Pa (as
+        clipped: ``offset / slope`` may round past the band's edge)."""
         nom = self.nominal
         lo, hi = self.band
         slope = min(max(self.slope, lo * nom.torque_per_pa), hi * nom.torque_per_pa)
@@ -316,3 +318,4 @@ class ClutchAdaptation:
         klo, khi = self.kiss_band
         kiss = min(max(self.offset / slope, klo * nom.kiss_pa), khi * nom.kiss_pa)
         self.offset = kiss * slope
+        return kiss
