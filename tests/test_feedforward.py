@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from tcc_shared.errors import ConfigError
 from tcc_shared.physics.linear_model import physical_form
 from tcc_tools.margins import KNOBS, design_bandwidth, margins
 from tcu.controllers.core import equilibrium_state
@@ -117,7 +118,7 @@ def test_feedforward_lead_where_each_structure_uses_the_engine_torque():
         assert make_slip_controller(name, config=ControllerConfig(feedforward_lead=False)).lead_time == 0.0
 
 
-def _tipin_peak(name: str, lead: bool, in_known_input: bool | None = None) -> float:
+def _tipin_peak(name: str, lead: bool, in_known_input: bool | None = None, preview: float | None = None) -> float:
     from unittest.mock import patch
 
     import tcc_tools.runner as runner
@@ -127,7 +128,7 @@ def _tipin_peak(name: str, lead: bool, in_known_input: bool | None = None) -> fl
     kinds = slip.LEAD_IN_KNOWN_INPUT if in_known_input is None else frozenset({name} if in_known_input else ())
 
     def config(**kw):
-        return base(**kw, feedforward_lead=lead)
+        return base(**kw, feedforward_lead=lead, feedforward_preview=preview)
 
     with patch.object(runner, "ControllerConfig", config), patch.object(slip, "LEAD_IN_KNOWN_INPUT", kinds):
         spec = runner.RunSpec(controller=name, scenario="hold", duration=6.0, disturbances=("tipin",))
@@ -143,3 +144,20 @@ def test_feedforward_lead_helps_a_pure_feedforward_and_an_observer_only_inside_i
     without = _tipin_peak("ddobc", False)
     assert _tipin_peak("ddobc", True) < 0.8 * without
     assert _tipin_peak("ddobc", True, in_known_input=False) > without
+
+
+def test_the_request_previews_the_apply_circuits_dead_time():
+    """The request leads ENGINE_TORQUE's change by the nominal actuator's dead time and a control tick
+    beyond the signal's latency (on the request only); on seed 0's nominal tip-in that lowers the DOBCs'
+    5 Hz-LP peak by a fifth or more (I-DOBC 6.2 -> 4.7, D-DOBC 4.8 -> 3.7 RPM)."""
+    from tcc_shared.physics.params import NominalModel
+    from tcu.controllers.slip import COMMAND_TRANSPORT
+
+    act = NominalModel().actuator
+    assert make_slip_controller("idobc").preview_time == pytest.approx(act.delay + COMMAND_TRANSPORT)
+    assert make_slip_controller("pi", config=ControllerConfig(feedforward_lead=False)).preview_time == 0.0
+    assert make_slip_controller("pi", config=ControllerConfig(feedforward_preview=0.01)).preview_time == 0.01
+    with pytest.raises(ConfigError, match="feedforward_preview"):
+        ControllerConfig(feedforward_preview=-0.001)
+    for name in ("idobc", "ddobc"):
+        assert _tipin_peak(name, True) < 0.85 * _tipin_peak(name, True, preview=0.0)

@@ -114,6 +114,13 @@ class ControllerConfig:
     twice -- while the reported torque lags, the speeds move the disturbance estimate by the torque not yet
     reported -- whereas led inside ``w`` the observer's model and the plant agree.  A plug-in's
     feed-forward is its own (no lead)."""
+    feedforward_preview: float | None = None
+    """s by which the torque request leads ENGINE_TORQUE's change beyond its latency (with
+    ``feedforward_lead``): the clutch torque is to arrive when the engine's does, after the apply
+    circuit's dead time and the command's transport.  None: the nominal actuator's dead time plus one
+    control tick (:data:`COMMAND_TRANSPORT`), 6 ms.  On the request in every controller: in I-DOBC and
+    D-DOBC the observers' model already delays the command by the dead time, so the preview is not
+    part of ``w``."""
     torque_signal_latency: float = 0.025
     """s, how late ENGINE_TORQUE reports the engine's torque: the ECM torque model's lag (~20 ms) plus half
     its 10 ms cycle -- a calibration of the powertrain CAN signal, from the ECM's specification."""
@@ -177,9 +184,17 @@ class ControllerConfig:
             )
         if not (math.isfinite(self.firing_notch_q) and 0.3 <= self.firing_notch_q <= 20.0):
             raise ConfigError("controller config: firing_notch_q must be within 0.3..20")
+        if self.feedforward_preview is not None and not (
+            math.isfinite(self.feedforward_preview) and 0.0 <= self.feedforward_preview <= 0.1
+        ):
+            raise ConfigError("controller config: feedforward_preview must be within 0..0.1 s (None: the actuator's)")
         if not (math.isfinite(self.reference_lag_learning) and 0.0 <= self.reference_lag_learning <= 60.0):
             raise ConfigError("controller config: reference_lag_learning must be within 0..60 s (0: no learning)")
 
+
+COMMAND_TRANSPORT = 1e-3
+"""s: a pressure command reaches the actuator at the plant's next 1 ms step (one control tick, as in the
+margins' loop model, :mod:`tcc_tools.margins`)."""
 
 LEAD_IN_KNOWN_INPUT: frozenset[str] = frozenset({"idobc", "ddobc"})
 """Controllers whose ENGINE_TORQUE lead goes into the cores' known input ``w`` (the others': onto the
@@ -267,7 +282,8 @@ class SlipController:
       While the signal is invalid the last valid value is held, so a change then reaches the
       disturbance estimate instead (estimation alone); before any valid value ``w = 0``.
     * A lead of ``lead_time`` (ENGINE_TORQUE's latency) on the engine torque -- inside the known input
-      ``w`` with ``lead_in_known_input`` (the DOBCs), on the feed-forward torque otherwise -- and the actuator lead
+      ``w`` with ``lead_in_known_input`` (the DOBCs), on the feed-forward torque otherwise -- a further
+      ``preview_time`` (the apply circuit's dead time and transport) on the request, and the actuator lead
       :class:`ActuatorLead` on the whole request: the loop is designed for the actuator the thesis leaves
       out (margins: :mod:`tcc_tools.margins`).
     * The observers integrate the clutch torque the actuator model predicts, not the command.
@@ -295,6 +311,10 @@ class SlipController:
     adaptation: ClutchAdaptation | None = None
     feedforward: bool = True
     lead_time: float = 0.0
+    preview_time: float = 0.0
+    """s by which the request leads the engine torque's change beyond ``lead_time``: the apply circuit's
+    dead time and the command's transport, so that the clutch torque arrives with the engine's.  On the
+    request only -- the observers' model already delays the command by the dead time."""
     lead_in_known_input: bool = False
     """Add the lead to the cores' known input ``w`` (observer and regulator) instead of the request."""
     ff_gain: float = 1.0
@@ -418,11 +438,12 @@ class SlipController:
                 self._te = engine_torque
             w = self._w()
             ahead = self._lead(engine_torque, dt)
+            preview = self._te_stair.slope * self.preview_time
             if self.lead_in_known_input:
                 w += ahead  # (4.9)-(4.11) and the observers take the torque as it will be reported
-                ff = 0.0
+                ff = self.ff_gain * preview  # the request, ahead of the apply circuit's dead time
             else:
-                ff = self.ff_gain * ahead
+                ff = self.ff_gain * (ahead + preview)
             if self._kernel:
                 u0 = self.core.step_floats((omega_p, omega_t), (slip_target,), (self._applied,), self._limit, dt, w)[0]
             else:
@@ -512,6 +533,7 @@ def make_slip_controller(
         adaptation = ClutchAdaptation(nominal_cal, capacity, nominal.pump_side_inertia)
         adaptation.reset(cal)
     act = nominal.actuator
+    preview = act.delay + COMMAND_TRANSPORT if cfg.feedforward_preview is None else cfg.feedforward_preview
     ff_gain = core.regulator.known_input_gain() if isinstance(core, (DDobcCore, IDobcCore)) else 1.0
     reference_lead = None
     if cfg.reference_lead:
@@ -528,6 +550,7 @@ def make_slip_controller(
         feedforward=cfg.feedforward,
         lead_time=cfg.torque_signal_latency if cfg.feedforward_lead and name in CONTROLLERS else 0.0,
         lead_in_known_input=name in LEAD_IN_KNOWN_INPUT,
+        preview_time=preview if cfg.feedforward_lead and name in CONTROLLERS else 0.0,
         ff_gain=ff_gain,
         lead=ActuatorLead(act.time_constant, cfg.actuator_lead) if cfg.actuator_lead < 1.0 else None,
         bumpless_calibration=cfg.bumpless_calibration,
