@@ -94,8 +94,8 @@ class Handover:
         lead = ctrl.reference_lead
         if lead is not None:
             entered = self.target is None
-            quiet = entered and plausible and not faults & _NOT_TORQUE and not ctrl.record.saturation
-            ahead = lead.step(target, slip, dt, quiet)
+            learn_lag = entered and plausible and not faults & _NOT_TORQUE and not ctrl.record.saturation
+            ahead = lead.step(target, slip, dt, learn_lag)
             if entered:
                 reference += ahead
         learn = plausible and self.may_learn(now, slip, target, faults)

@@ -32,6 +32,7 @@ from tcc_shared.errors import ConfigError
 from tcc_shared.physics.converter import CapacityMap
 from tcc_shared.physics.linear_model import SLIP_ROW, FloatArray, LinearModel, physical_form
 from tcc_shared.physics.params import NominalModel
+from tcc_shared.units import RAD_S_PER_RPM
 from tcu.controllers.actuator import ActuatorLead, ActuatorModel
 from tcu.controllers.adaptation import Calibration, ClutchAdaptation
 from tcu.controllers.core import DDobcCore, DopcCore, IDobcCore, PiCore
@@ -584,10 +585,10 @@ def nominal_ramp_lag(name: ControllerName, nominal: NominalModel, config: Contro
 
     from tcc_shared.physics.linear_model import discretize
 
-    tick = 1e-3
+    tick = COMMAND_TRANSPORT  # the control tick
     cfg = dataclasses.replace(config, adaptation=False, reference_lead=False)
     ctrl = make_slip_controller(name, nominal, cfg)
-    rpm = math.pi / 30.0
+    rpm = RAD_S_PER_RPM
     wp, wt, te, target = RAMP_LAG_PUMP_RPM * rpm, (RAMP_LAG_PUMP_RPM - 40.0) * rpm, 80.0, 40.0 * rpm
     ctrl.reset(wp, wt, ctrl.stage.torque_to_pressure(60.0), te)
     for _ in range(1000):  # estimators to their steady gains
