@@ -197,11 +197,11 @@ class TcuCore:
         """The clutch calibration in use (learned or stored) with the reference lead's lag, to save across
         runs."""
         ctrl = self.controller
-        lead = ctrl.reference_lag
+        lag = ctrl.reference_lag
         if ctrl.adaptation is not None:
-            return dataclasses.replace(ctrl.adaptation.calibration, reference_lag=lead)
+            return dataclasses.replace(ctrl.adaptation.calibration, reference_lag=lag)
         st = ctrl.stage
-        return Calibration(st.torque_per_pa, st.p_stroke, reference_lag=lead)
+        return Calibration(st.torque_per_pa, st.p_stroke, reference_lag=lag)
 
     def shutdown_frames(self, now: float) -> list[can.Message]:
         """Frames for an orderly stop: pressure 0 in OPEN mode and a final status frame."""

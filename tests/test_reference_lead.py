@@ -118,8 +118,9 @@ def test_the_prior_is_the_nominal_loops_lag():
         assert 0.8 / cfg.slip_pole < lag < 1.3 / cfg.slip_pole
     slow = dataclasses.replace(cfg, slip_pole=8.0)
     assert nominal_ramp_lag("idobc", _nominal(), slow) > 1.4 * nominal_ramp_lag("idobc", _nominal(), cfg)
-    for name in ("dopc", "pi"):  # the PI's map feed-forward leads a ramp on the design model: floored
-        assert nominal_ramp_lag(name, _nominal(), cfg) >= 0.0
+    # the PI's map feed-forward leads a ramp on the design model (-0.09 s there): floored at 0
+    assert nominal_ramp_lag("pi", _nominal(), cfg) == 0.0
+    assert 0.0 < nominal_ramp_lag("dopc", _nominal(), cfg) < nominal_ramp_lag("idobc", _nominal(), cfg)
 
 
 def _nominal():  # type: ignore[no-untyped-def]

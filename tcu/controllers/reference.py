@@ -10,7 +10,8 @@ whose slip responds like ``1 / (tau s + 1)`` trails a ramp ``r' t`` by ``tau r'`
 reference feed-forward, ``r_ff = r + tau r'`` (the reference model of (4.9)-(4.11) sees the led
 target), takes that lag out where ``tau`` is right.  The lag the nominal model predicts
 (:func:`tcu.controllers.slip.nominal_ramp_lag`) is a prior only: the converter's real slope against
-slip (the design model's fixed-flow linearisation has 6-15x too little of it) and the plant's actuator
+slip (1.1-6.5 N·m per rad/s in the TCU's K-factor map at 1000-3200 RPM, against the fixed-flow design
+model's 0.33 on the pump speed) and the plant's actuator
 set the lag the loop shows, so :class:`ReferenceLead` learns it from the error the loop leaves while a
 ramp is held, bounded, and the learned value is stored with the clutch calibration.
 
@@ -56,14 +57,14 @@ class StaircaseSlope:
         age at this tick (the ``dt`` counts from the next tick on)."""
         self.age += self._dt
         self._dt = dt
+        hold = 1.5 * self.cycle
         if value != self.sample:
-            hold = 1.5 * self.cycle
             if self.sample == self.sample and self.age > 0.0 and (self.age <= hold or not self.consecutive):
                 self.slope = (value - self.sample) / self.age
             else:
                 self.slope = 0.0
             self.sample, self.age = value, 0.0
-        if self.age > 1.5 * self.cycle:
+        if self.age > hold:
             self.slope = 0.0  # no new value for 1.5 cycles: the signal is steady
         return self.slope
 
